@@ -25,6 +25,8 @@ from pathlib import Path
 from typing import Any
 
 DEFAULT_PRESET = "vlti_gravity"
+#: Shack-Hartmann slope models of the plant (``wfs.model``).
+WFS_MODELS = ("geometric", "diffractive")
 _PRESET_PACKAGE = "prex_ctrl.presets"
 
 
@@ -179,6 +181,9 @@ class WavefrontSensorConfig:
         Detected photons per subaperture per frame; 0 means noiseless.
     read_noise_electrons : float
         Detector read noise, e- rms per pixel.
+    model : {"geometric", "diffractive"}
+        Slope model: ``"geometric"`` (mean wavefront gradient per subaperture, linear) or
+        ``"diffractive"`` (spot images from the subaperture's field, pixelated, centroided).
     """
 
     subapertures: int = _bounded(1, 128)
@@ -189,8 +194,11 @@ class WavefrontSensorConfig:
     photons_per_subaperture: float = _non_negative()
     read_noise_electrons: float = _non_negative()
     subaperture_pitch_m: float | None = _positive(default=None)
+    model: str = "geometric"
 
     def check(self, path: str) -> None:
+        if self.model not in WFS_MODELS:
+            raise ConfigError(f"{path}.model: expected one of {', '.join(WFS_MODELS)}, got {self.model!r}")
         pixels = self.field_of_view_arcsec / self.pixel_scale_arcsec
         if abs(pixels - round(pixels)) > 1e-6 or round(pixels) < 2:
             raise ConfigError(

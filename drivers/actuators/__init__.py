@@ -1,0 +1,1 @@
+"""Piston-actuator backends, chosen by name (see the registry in this package)."""
