@@ -31,7 +31,7 @@ from typing import Callable, Literal
 import numpy as np
 from scipy import signal
 
-from hil_sim.plant import HILPlant
+from hil_sim.plant import HILPlant, PlantStep
 from prex_ctrl.config import Config
 from prex_ctrl.loop_tuning import TuningResult, tune, woofer_loop
 from prex_ctrl.prex_pipeline import PrexPipeline
@@ -256,6 +256,7 @@ def run_closed_loop(
     open_result: ClosedLoopResult | None = None,
     pipeline_options: dict | None = None,
     controller_options: dict | None = None,
+    step_observer: Callable[[PlantStep], None] | None = None,
 ) -> ClosedLoopResult:
     """Run the plant with P-REx and the two-stage controller in process.
 
@@ -281,6 +282,9 @@ def run_closed_loop(
         An open-loop run of the same configuration and seed, for the tuning.
     pipeline_options, controller_options : dict, optional
         Further arguments of :class:`PrexPipeline` and :class:`TwoStageController`.
+    step_observer : callable, optional
+        Called with every :class:`hil_sim.plant.PlantStep` (e.g. a
+        :class:`hil_sim.recorder.TelemetryRecorder`'s ``add``, to record the run's telemetry).
 
     Returns
     -------
@@ -342,6 +346,8 @@ def run_closed_loop(
     for tick in range(n_ticks):
         step = plant.step(setpoints)
         setpoints = None
+        if step_observer is not None:
+            step_observer(step)
         for m in step.fringe_measurements:
             ctrl.on_fringe_measurement(m.opd_m)
             ft_t.append(m.time_s)
@@ -410,16 +416,21 @@ def _ft_noise_rms(config: Config, seed: int | None) -> float:
 
 
 def compare_modes(config: Config, seconds: float | None = None, *, seed: int | None = None,
-                  progress: Callable[[str, float], None] | None = None, **options) -> list[ClosedLoopResult]:
+                  progress: Callable[[str, float], None] | None = None,
+                  open_step_observer: Callable[[PlantStep], None] | None = None,
+                  **options) -> list[ClosedLoopResult]:
     """Open loop, FT only and P-REx + FT on the same configuration and seed.
 
     The open-loop run comes first; the two closed-loop modes are tuned on it
     (:func:`tune_from_open_loop`) unless ``woofer_gain`` is in ``options``.
+    ``open_step_observer`` sees every plant step of the open-loop run (to record its
+    telemetry for ``prex replay``).
     """
     def prog(mode):
         return None if progress is None else (lambda t: progress(mode, t))
 
-    open_r = run_closed_loop(config, "open", seconds, seed=seed, progress=prog("open"), **options)
+    open_r = run_closed_loop(config, "open", seconds, seed=seed, progress=prog("open"),
+                             step_observer=open_step_observer, **options)
     out = [open_r]
     out.append(run_closed_loop(config, "woofer", seconds, seed=seed, open_result=open_r,
                                progress=prog("woofer"), **options))
