@@ -369,6 +369,134 @@ class FringeTrackerConfig:
     noise_rms_m: float | None = _non_negative(default=None)
 
 
+#: Piston-actuator backends known to the driver registry (``links.actuator``).
+ACTUATOR_BACKENDS = ("virtual", "can", "zmq")
+
+
+@dataclass(frozen=True)
+class SecurityConfig:
+    """ZeroMQ transport security (prex-wire 1, "Security").
+
+    Every TCP endpoint uses CURVE; plain sockets are refused unless ``allow_plain`` is true
+    and the endpoint is ipc or loopback TCP. Key files are those written by
+    ``zmq.auth.create_certificates`` (``NAME.key`` public, ``NAME.key_secret`` secret).
+
+    Attributes
+    ----------
+    curve : bool
+        Use CURVE authentication and encryption.
+    allow_plain : bool
+        Allow unencrypted sockets on ipc and loopback TCP only.
+    server_secret_key_file, server_public_key_file : str or None
+        Key pair of the binding side (RTC, actuator node, controller status).
+    client_secret_key_file, client_public_key_file : str or None
+        Key pair of the connecting side.
+    authorized_clients_dir : str or None
+        Directory of the public keys a server accepts; any other client is refused.
+    """
+
+    curve: bool = False
+    allow_plain: bool = True
+    server_secret_key_file: str | None = None
+    server_public_key_file: str | None = None
+    client_secret_key_file: str | None = None
+    client_public_key_file: str | None = None
+    authorized_clients_dir: str | None = None
+
+    def check(self, path: str) -> None:
+        if self.curve:
+            for name in ("server_public_key_file", "client_secret_key_file", "client_public_key_file"):
+                if getattr(self, name) is None:
+                    raise ConfigError(f"{path}.{name}: required when curve = true")
+
+
+@dataclass(frozen=True)
+class CanBusConfig:
+    """python-can bus of the CAN actuator backend.
+
+    Attributes
+    ----------
+    interface : str
+        python-can interface: ``"virtual"`` (in-process twin), ``"udp_multicast"`` (between
+        processes on one host), ``"socketcan"`` (hardware).
+    channel : str
+        Channel of that interface (e.g. ``"can0"``, a multicast group address).
+    bitrate : int
+        Bus bit rate, bit/s (used by hardware interfaces).
+    """
+
+    interface: str = "virtual"
+    channel: str = "prex"
+    bitrate: int = _bounded(10_000, 8_000_000, default=1_000_000)
+
+
+@dataclass(frozen=True)
+class LinksConfig:
+    """Real-time links: AO telemetry in, actuator commands out (docs/protocol.md).
+
+    Attributes
+    ----------
+    telemetry_endpoint : str
+        RTC telemetry PUB (the RTC binds; the controller connects).
+    static_endpoint : str
+        RTC static-data REP.
+    fringe_endpoint : str or None
+        Fringe-tracker measurements PUB; None = on the telemetry socket.
+    status_endpoint : str
+        Controller status PUB (the controller binds).
+    status_rate_hz : float
+        Controller status rate, Hz.
+    stall_timeout_s : float
+        Telemetry silence after which the tweeter freezes and the actuator holds, s.
+    request_timeout_s : float
+        Timeout of one static-data request, s (retried ``request_retries`` times).
+    request_retries : int
+        Static-data request attempts.
+    actuator : {"virtual", "can", "zmq"}
+        Actuator backend (driver registry name).
+    actuator_command_endpoint, actuator_status_endpoint : str
+        ZeroMQ actuator node: command SUB and status PUB (the node binds).
+    delay_lines : list of int
+        Delay-line index (0-7, as on CAN) of each telescope, in ``array.telescopes`` order;
+        empty = 0, 1, 2, ...
+    send_retries : int
+        Transport retries of one setpoint before the safe state.
+    actuator_status_timeout_s : float
+        An actuator silent for longer is an alarm and the safe state, s.
+    can : CanBusConfig
+        The CAN bus.
+    security : SecurityConfig
+        CURVE keys and the plain-socket policy.
+    """
+
+    telemetry_endpoint: str = "ipc:///tmp/prex-rtc-telemetry"
+    static_endpoint: str = "ipc:///tmp/prex-rtc-static"
+    fringe_endpoint: str | None = None
+    status_endpoint: str = "ipc:///tmp/prex-status"
+    status_rate_hz: float = _bounded(0.1, 1000.0, default=10.0)
+    stall_timeout_s: float = _bounded(1e-3, 60.0, default=0.1)
+    request_timeout_s: float = _bounded(1e-3, 60.0, default=1.0)
+    request_retries: int = _bounded(1, 100, default=3)
+    actuator: str = "zmq"
+    actuator_command_endpoint: str = "ipc:///tmp/prex-dl-command"
+    actuator_status_endpoint: str = "ipc:///tmp/prex-dl-status"
+    delay_lines: list[int] = field(default_factory=list)
+    send_retries: int = _bounded(0, 100, default=3)
+    actuator_status_timeout_s: float = _bounded(1e-3, 60.0, default=0.5)
+    can: CanBusConfig = field(default_factory=CanBusConfig)
+    security: SecurityConfig = field(default_factory=SecurityConfig)
+
+    def check(self, path: str) -> None:
+        if self.actuator not in ACTUATOR_BACKENDS:
+            raise ConfigError(f"{path}.actuator: expected one of {', '.join(ACTUATOR_BACKENDS)}, "
+                              f"got {self.actuator!r}")
+        for i, line in enumerate(self.delay_lines):
+            if not 0 <= line <= 7:
+                raise ConfigError(f"{path}.delay_lines[{i}]: delay-line index 0-7 (CAN id nibble), got {line}")
+        if len(set(self.delay_lines)) != len(self.delay_lines):
+            raise ConfigError(f"{path}.delay_lines: indices must be distinct, got {self.delay_lines}")
+
+
 @dataclass(frozen=True)
 class Config:
     """The whole configuration of a run."""
@@ -383,6 +511,7 @@ class Config:
     delay_line: DelayLineConfig
     fringe_tracker: FringeTrackerConfig
     vibrations: VibrationsConfig = field(default_factory=VibrationsConfig)
+    links: LinksConfig = field(default_factory=LinksConfig)
     name: str = ""
 
     @property
@@ -423,6 +552,17 @@ class Config:
                     f"vibrations.lines[{i}].frequency_hz: must be below the Nyquist "
                     f"frequency {clock / 2} Hz of simulation.clock_rate_hz"
                 )
+        n_lines = len(self.links.delay_lines)
+        if n_lines and n_lines != len(self.array.telescopes):
+            raise ConfigError(
+                f"links.delay_lines: one delay-line index per telescope ({len(self.array.telescopes)} "
+                f"in array.telescopes), got {n_lines}"
+            )
+
+    @property
+    def delay_line_indices(self) -> list[int]:
+        """Delay-line index of each telescope (``links.delay_lines``, default 0, 1, 2, ...)."""
+        return list(self.links.delay_lines) or list(range(len(self.array.telescopes)))
 
 
 # --------------------------------------------------------------------------- building

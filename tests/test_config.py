@@ -1,5 +1,6 @@
 """Configuration: presets load, and every kind of bad value is named."""
 
+import re
 from pathlib import Path
 
 import pytest
@@ -74,3 +75,25 @@ def test_bad_values_name_the_key(tmp_path, text, message):
 def test_missing_file_is_named(tmp_path):
     with pytest.raises(ConfigError, match="configuration file not found"):
         load_config(tmp_path / "absent.toml")
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"links.actuator": "serial"}, "links.actuator: expected one of virtual, can, zmq"),
+    ({"links.delay_lines": [0, 9, 1, 2]}, "links.delay_lines[1]: delay-line index 0-7"),
+    ({"links.delay_lines": [0, 1]}, "links.delay_lines: one delay-line index per telescope"),
+    ({"links.delay_lines": [0, 1, 1, 2]}, "links.delay_lines: indices must be distinct"),
+    ({"links.security.curve": True}, "links.security.server_public_key_file: required when curve = true"),
+    ({"links.stall_timeout_s": 0.0}, "links.stall_timeout_s"),
+    ({"links.can.bitrate": 5}, "links.can.bitrate"),
+])
+def test_links_errors_name_the_key(overrides, message):
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        load_config(None, overrides=overrides)
+
+
+def test_links_defaults_and_delay_line_indices():
+    config = load_config(None)
+    assert config.links.actuator == "zmq" and config.links.can.interface == "virtual"
+    assert config.delay_line_indices == [0, 1, 2, 3]
+    mapped = load_config(None, overrides={"links.delay_lines": [3, 2, 1, 0]})
+    assert mapped.delay_line_indices == [3, 2, 1, 0]
