@@ -243,6 +243,43 @@ def tune_from_open_loop(config: Config, open_result: ClosedLoopResult, prex: boo
                 crossovers_hz=TUNING_CROSSOVERS_HZ, **kwargs)
 
 
+
+def resolve_settings(config: Config, mode: str, woofer_gain: float | None, crossover_hz: float | None,
+                     open_result: ClosedLoopResult | None, seed: int | None
+                     ) -> tuple[float, float, TuningResult | None]:
+    """Woofer gain, crossover (Hz) and the tuning behind them, for one closed-loop run.
+
+    A None gain outside ``"open"`` is tuned on ``open_result`` (:func:`tune_from_open_loop`);
+    a given gain with a None crossover takes :data:`DEFAULT_CROSSOVER_HZ`.
+    """
+    tuning = None
+    if mode != "open" and woofer_gain is None:
+        if open_result is None:
+            raise ValueError("tuning the woofer needs the open-loop run of the same seed (open_result)")
+        tuning = tune_from_open_loop(config, open_result, mode == "prex+woofer", _ft_noise_rms(config, seed))
+        woofer_gain = tuning.gain
+        if mode == "prex+woofer" and crossover_hz is None:
+            crossover_hz = float(tuning.crossover_hz)
+    if woofer_gain is None:
+        woofer_gain = 0.1  # unused in "open"
+    if crossover_hz is None:
+        crossover_hz = DEFAULT_CROSSOVER_HZ
+    return float(woofer_gain), float(crossover_hz), tuning
+
+
+def residual_statistics(tick_time_s: np.ndarray, residual_opd_m: np.ndarray, settle_s: float,
+                        mode: str) -> tuple[np.ndarray, np.ndarray]:
+    """Residual OPD rms (m) and fraction within lambda/4 at 2.2 um per baseline, after ``settle_s``.
+
+    The mean is removed only in ``"open"``, where the delay lines do nothing and the OPD's
+    mean is arbitrary.
+    """
+    r = residual_opd_m[tick_time_s >= settle_s]
+    if mode == "open":
+        r = r - r.mean(axis=0)
+    return np.sqrt(np.mean(r**2, axis=0)), np.mean(np.abs(r) < LAMBDA_K_M / 4.0, axis=0)
+
+
 def run_closed_loop(
     config: Config,
     mode: Literal["open", "woofer", "prex+woofer"],
@@ -298,20 +335,11 @@ def run_closed_loop(
                          "(load the config with a longer duration)")
     controller_options = dict(controller_options or {})
     fade = float(controller_options.get("fade_time_s", 0.5))
-    tuning = None
-    if mode != "open" and woofer_gain is None:
-        if open_result is None:
-            open_result = run_closed_loop(config, "open", seconds, settle_s=settle_s, seed=seed,
-                                          pipeline_options=pipeline_options)
-        noise = _ft_noise_rms(config, seed)
-        tuning = tune_from_open_loop(config, open_result, mode == "prex+woofer", noise)
-        woofer_gain = tuning.gain
-        if mode == "prex+woofer" and crossover_hz is None:
-            crossover_hz = float(tuning.crossover_hz)
-    if woofer_gain is None:
-        woofer_gain = 0.1  # unused in "open"
-    if crossover_hz is None:
-        crossover_hz = DEFAULT_CROSSOVER_HZ
+    if mode != "open" and woofer_gain is None and open_result is None:
+        open_result = run_closed_loop(config, "open", seconds, settle_s=settle_s, seed=seed,
+                                      pipeline_options=pipeline_options)
+    woofer_gain, crossover_hz, tuning = resolve_settings(config, mode, woofer_gain, crossover_hz,
+                                                         open_result, seed)
     commanded_crossover = crossover_hz if mode == "prex+woofer" else math.nan
 
     plant = HILPlant(config, seed=seed)
@@ -378,12 +406,7 @@ def run_closed_loop(
             progress((tick + 1) / config.simulation.clock_rate_hz)
     wall = time.perf_counter() - t_wall
 
-    sel = tick_time >= settle
-    r = residual[sel]
-    if mode == "open":
-        r = r - r.mean(axis=0)
-    rms = np.sqrt(np.mean(r**2, axis=0))
-    within = np.mean(np.abs(r) < LAMBDA_K_M / 4.0, axis=0)
+    rms, within = residual_statistics(tick_time, residual, settle, mode)
     return ClosedLoopResult(
         mode=mode, baselines=[b.name for b in plant.geometry.baselines], rms_m=rms,
         within_quarter_wave=within, woofer_gain=float(woofer_gain), crossover_hz=float(commanded_crossover),
@@ -418,29 +441,33 @@ def _ft_noise_rms(config: Config, seed: int | None) -> float:
 def compare_modes(config: Config, seconds: float | None = None, *, seed: int | None = None,
                   progress: Callable[[str, float], None] | None = None,
                   open_step_observer: Callable[[PlantStep], None] | None = None,
+                  runner: Callable[..., ClosedLoopResult] | None = None,
                   **options) -> list[ClosedLoopResult]:
     """Open loop, FT only and P-REx + FT on the same configuration and seed.
 
     The open-loop run comes first; the two closed-loop modes are tuned on it
     (:func:`tune_from_open_loop`) unless ``woofer_gain`` is in ``options``.
     ``open_step_observer`` sees every plant step of the open-loop run (to record its
-    telemetry for ``prex replay``).
+    telemetry for ``prex replay``). ``runner`` runs one mode (default :func:`run_closed_loop`, in
+    process; :func:`prex_ctrl.cli.hil_links.run_over_links` runs it over the real-time links).
     """
+    run = run_closed_loop if runner is None else runner
+
     def prog(mode):
         return None if progress is None else (lambda t: progress(mode, t))
 
-    open_r = run_closed_loop(config, "open", seconds, seed=seed, progress=prog("open"),
-                             step_observer=open_step_observer, **options)
+    open_r = run(config, "open", seconds, seed=seed, progress=prog("open"),
+                 step_observer=open_step_observer, **options)
     out = [open_r]
-    out.append(run_closed_loop(config, "woofer", seconds, seed=seed, open_result=open_r,
-                               progress=prog("woofer"), **options))
+    out.append(run(config, "woofer", seconds, seed=seed, open_result=open_r,
+                   progress=prog("woofer"), **options))
     # With the tweeter faded out the woofer falls back to the FT-only design.
     prex_options = dict(options)
     prex_options["controller_options"] = {
         "woofer_gain_alone": out[-1].woofer_gain, **(options.get("controller_options") or {}),
     }
-    out.append(run_closed_loop(config, "prex+woofer", seconds, seed=seed, open_result=open_r,
-                               progress=prog("prex+woofer"), **prex_options))
+    out.append(run(config, "prex+woofer", seconds, seed=seed, open_result=open_r,
+                   progress=prog("prex+woofer"), **prex_options))
     return out
 
 
