@@ -369,6 +369,40 @@ class FringeTrackerConfig:
     noise_rms_m: float | None = _non_negative(default=None)
 
 
+#: Controller modes (``controller.mode``).
+CONTROLLER_MODES = ("open", "woofer", "prex+woofer")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """The production controller's settings (``prex run``; ``prex hil`` and ``prex tune`` tune their own).
+
+    Attributes
+    ----------
+    mode : {"open", "woofer", "prex+woofer"}
+        ``open``: delay lines held; ``woofer``: fringe-tracker loop alone; ``prex+woofer``:
+        P-REx feed-forward plus the woofer.
+    woofer_gain : float
+        Woofer integrator gain per FT measurement (``prex tune`` designs it).
+    crossover_hz : float
+        Tweeter high-pass crossover, Hz (0 = none).
+    wind_window_s : float
+        Telemetry window of each wind fit, s.
+    wind_every_s : float
+        Interval between wind fits, s.
+    """
+
+    mode: str = "prex+woofer"
+    woofer_gain: float = _bounded(0.0, 2.0, low_open=True, default=0.3)
+    crossover_hz: float = _non_negative(default=0.0)
+    wind_window_s: float = _bounded(0.1, 60.0, default=2.0)
+    wind_every_s: float = _bounded(0.01, 60.0, default=1.0)
+
+    def check(self, path: str) -> None:
+        if self.mode not in CONTROLLER_MODES:
+            raise ConfigError(f"{path}.mode: expected one of {', '.join(CONTROLLER_MODES)}, got {self.mode!r}")
+
+
 #: Piston-actuator backends known to the driver registry (``links.actuator``).
 ACTUATOR_BACKENDS = ("virtual", "can", "zmq")
 
@@ -512,6 +546,7 @@ class Config:
     fringe_tracker: FringeTrackerConfig
     vibrations: VibrationsConfig = field(default_factory=VibrationsConfig)
     links: LinksConfig = field(default_factory=LinksConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
     name: str = ""
 
     @property

@@ -97,3 +97,12 @@ def test_links_defaults_and_delay_line_indices():
     assert config.delay_line_indices == [0, 1, 2, 3]
     mapped = load_config(None, overrides={"links.delay_lines": [3, 2, 1, 0]})
     assert mapped.delay_line_indices == [3, 2, 1, 0]
+
+
+def test_controller_section_defaults_and_errors():
+    config = load_config(None)
+    assert config.controller.mode == "prex+woofer" and config.controller.wind_window_s == 2.0
+    with pytest.raises(ConfigError, match=re.escape("controller.mode: expected one of open, woofer, prex+woofer")):
+        load_config(None, overrides={"controller.mode": "tweeter"})
+    with pytest.raises(ConfigError, match=re.escape("controller.woofer_gain")):
+        load_config(None, overrides={"controller.woofer_gain": 0.0})
