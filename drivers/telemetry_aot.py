@@ -1,7 +1,10 @@
 """Telemetry in the Adaptive Optics Telemetry (AOT) FITS standard, through ``aotpy``.
 
-`write_aot` and `read_aot` map a `TelemetryRecord` onto an `aotpy.AOSystem` and back;
-`write_atmospheric_estimate` appends P-REx's layer estimates to an existing AOT file.
+`write_aot` and `read_aot` map a `TelemetryRecord` onto an `aotpy.AOSystem` and back
+(`build_aosystem` and `record_from_aosystem` do it in memory);
+`write_atmospheric_estimate` appends P-REx's layer estimates to an existing AOT file
+(`atmospheric_estimate` and `add_atmospheric_estimate` to an in-memory system, which
+`write_aosystem` writes).
 
 Mapping (record <-> aotpy):
 
@@ -66,7 +69,9 @@ import numpy as np
 from .telemetry_record import TelemetryRecord
 
 __all__ = ["write_aot", "read_aot", "verify_aot", "build_aosystem", "write_atmospheric_estimate",
-           "read_atmospheric_estimate", "ESTIMATE_UID", "slope_unit_factor"]
+           "read_atmospheric_estimate", "ESTIMATE_UID", "slope_unit_factor",
+           "record_from_aosystem", "atmospheric_estimate", "add_atmospheric_estimate",
+           "write_aosystem", "read_aosystem", "aot_subaperture_mask"]
 
 ESTIMATE_UID = "P-REx estimate"
 """UID of the `aotpy.AtmosphericParameters` entry that holds P-REx's estimates."""
@@ -163,7 +168,8 @@ def _atmosphere_object(record: TelemetryRecord, sky_rotation_deg: float):
     return atm
 
 
-def _aot_mask(subap_mask: np.ndarray) -> np.ndarray:
+def aot_subaperture_mask(subap_mask: np.ndarray) -> np.ndarray:
+    """AOT's ``subaperture_mask`` of a boolean map: -1 invalid, else the row-major index."""
     mask = np.full(subap_mask.shape, -1, dtype=np.int32)
     mask[subap_mask] = np.arange(int(subap_mask.sum()), dtype=np.int32)  # row-major
     return mask
@@ -220,7 +226,7 @@ def build_aosystem(record: TelemetryRecord, *, tip_tilt_columns: int = 0,
     wfs = aotpy.ShackHartmann(
         "WFS", source=source, n_valid_subapertures=record.n_valid,
         measurements=aotpy.Image("WFS MEASUREMENTS", measurements, unit="rad", time=time),
-        subaperture_mask=aotpy.Image("WFS SUBAPERTURE MASK", _aot_mask(record.subap_mask)),
+        subaperture_mask=aotpy.Image("WFS SUBAPERTURE MASK", aot_subaperture_mask(record.subap_mask)),
         wavelength=record.wfs_wavelength_m, detector=detector)
 
     correctors, loops = [], []
@@ -498,8 +504,40 @@ def read_aot(path: str | os.PathLike, *, wfs_uid: str | None = None,
         With ``residual_slopes``/``dm_commands``/``interaction_matrix`` when a loop is
         closed, else with ``pol_slopes`` (an open loop measures the full turbulence).
     """
+    return record_from_aosystem(
+        _read_system(path), source=path, wfs_uid=wfs_uid, loop_uids=loop_uids,
+        slope_unit=slope_unit, pixel_scale_arcsec=pixel_scale_arcsec,
+        loop_delay_frames=loop_delay_frames, subap_pitch_m=subap_pitch_m, subap_mask=subap_mask,
+        atmosphere_uid=atmosphere_uid, sky_rotation_deg=sky_rotation_deg)
+
+
+def record_from_aosystem(system, *, source: str | os.PathLike = "<AOSystem>",
+                         wfs_uid: str | None = None, loop_uids: list[str] | None = None,
+                         slope_unit: str | None = None, pixel_scale_arcsec: float | None = None,
+                         loop_delay_frames: int | None = None, subap_pitch_m: float | None = None,
+                         subap_mask: np.ndarray | None = None, atmosphere_uid: str | None = None,
+                         sky_rotation_deg: float = 0.0) -> TelemetryRecord:
+    """One Shack-Hartmann's telemetry from an in-memory `aotpy.AOSystem`.
+
+    What `read_aot` does after reading the file; also the path of aotpy's translations of
+    raw recordings (`drivers.eso_recording`), which never touch an AOT file.
+
+    Parameters
+    ----------
+    system : aotpy.AOSystem
+        The system.
+    source : str or path-like
+        Where it came from, for error messages.
+    wfs_uid, loop_uids, slope_unit, pixel_scale_arcsec, loop_delay_frames, subap_pitch_m, \
+subap_mask, atmosphere_uid, sky_rotation_deg
+        As in `read_aot`.
+
+    Returns
+    -------
+    TelemetryRecord
+    """
     aotpy = _aotpy()
-    system = _read_system(path)
+    path = source
     sensors = [w for w in system.wavefront_sensors if isinstance(w, aotpy.ShackHartmann)]
     if not sensors:
         raise ValueError(f"{path}: no Shack-Hartmann wavefront sensor")
@@ -509,7 +547,7 @@ def read_aot(path: str | os.PathLike, *, wfs_uid: str | None = None,
     if wfs.subaperture_mask is not None:
         mask_data = wfs.subaperture_mask.data
     elif subap_mask is not None:
-        mask_data = _aot_mask(np.asarray(subap_mask, dtype=bool))
+        mask_data = aot_subaperture_mask(np.asarray(subap_mask, dtype=bool))
     else:
         raise ValueError(f"{path}: WFS '{wfs.uid}' has no subaperture_mask: pass subap_mask=")
 
@@ -634,18 +672,13 @@ def _per_layer(name: str, value, shape: tuple[int, ...] | None) -> np.ndarray:
     return arr
 
 
-def write_atmospheric_estimate(path_in: str | os.PathLike, path_out: str | os.PathLike,
-                               speed_m_s, direction_deg, weights=None, *, heights_m=None,
-                               timestamps_s=None, sky_rotation_deg: float = 0.0,
-                               uid: str = ESTIMATE_UID) -> None:
-    """Copy an AOT file, adding P-REx's wind/layer estimates as AtmosphericParameters.
-
-    An existing entry with the same ``uid`` is replaced, so re-running is idempotent.
+def atmospheric_estimate(speed_m_s, direction_deg, weights=None, *, heights_m=None,
+                         timestamps_s=None, sky_rotation_deg: float = 0.0,
+                         uid: str = ESTIMATE_UID):
+    """P-REx's wind/layer estimates as an `aotpy.AtmosphericParameters` entry.
 
     Parameters
     ----------
-    path_in, path_out : str or path-like
-        Source AOT file and destination (may be the same file; it is replaced atomically).
     speed_m_s : array_like, shape (L,) or (t, L)
         Wind speed of each layer, m/s -> ``layers_wind_speed``.
     direction_deg : array_like, same shape
@@ -661,6 +694,10 @@ def write_atmospheric_estimate(path_in: str | os.PathLike, path_out: str | os.Pa
         WFS-to-sky rotation, deg.
     uid : str
         UID of the entry.
+
+    Returns
+    -------
+    aotpy.AtmosphericParameters
     """
     aotpy = _aotpy()
     speed = _per_layer("speed_m_s", speed_m_s, None)
@@ -680,11 +717,35 @@ def write_atmospheric_estimate(path_in: str | os.PathLike, path_out: str | os.Pa
         if stamps.shape != (speed.shape[0],):
             raise ValueError(f"timestamps_s: expected {speed.shape[0]} values, got {stamps.size}")
         atm.time = aotpy.Time(f"{uid} time", timestamps=stamps.tolist())
+    return atm
 
-    system = _read_system(path_in)
-    system.atmosphere_params = [a for a in system.atmosphere_params if a.uid != uid] + [atm]
-    out = Path(path_out)
-    # Write beside the destination, then rename: path_out may be path_in.
+
+def add_atmospheric_estimate(system, estimate) -> None:
+    """Put an estimate entry into ``system``, replacing any entry with its uid (idempotent).
+
+    Parameters
+    ----------
+    system : aotpy.AOSystem
+        Changed in place.
+    estimate : aotpy.AtmosphericParameters
+        From `atmospheric_estimate`.
+    """
+    system.atmosphere_params = [a for a in system.atmosphere_params
+                                if a.uid != estimate.uid] + [estimate]
+
+
+def write_aosystem(system, path: str | os.PathLike) -> None:
+    """Write an `aotpy.AOSystem` as AOT FITS, atomically (the old file stays until done).
+
+    Parameters
+    ----------
+    system : aotpy.AOSystem
+        The system (read from a file, translated from a raw recording or built).
+    path : str or path-like
+        Destination; replaced if it exists.
+    """
+    out = Path(path)
+    # Write beside the destination, then rename: the destination may be the source.
     fd, tmp = tempfile.mkstemp(suffix=".fits", dir=out.parent)
     os.close(fd)
     try:
@@ -694,6 +755,34 @@ def write_atmospheric_estimate(path_in: str | os.PathLike, path_out: str | os.Pa
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def write_atmospheric_estimate(path_in: str | os.PathLike, path_out: str | os.PathLike,
+                               speed_m_s, direction_deg, weights=None, *, heights_m=None,
+                               timestamps_s=None, sky_rotation_deg: float = 0.0,
+                               uid: str = ESTIMATE_UID) -> None:
+    """Copy an AOT file, adding P-REx's wind/layer estimates as AtmosphericParameters.
+
+    An existing entry with the same ``uid`` is replaced, so re-running is idempotent.
+
+    Parameters
+    ----------
+    path_in, path_out : str or path-like
+        Source AOT file and destination (may be the same file; it is replaced atomically).
+    speed_m_s, direction_deg, weights, heights_m, timestamps_s, sky_rotation_deg, uid
+        As in `atmospheric_estimate`.
+    """
+    estimate = atmospheric_estimate(speed_m_s, direction_deg, weights, heights_m=heights_m,
+                                    timestamps_s=timestamps_s, sky_rotation_deg=sky_rotation_deg,
+                                    uid=uid)
+    system = _read_system(path_in)
+    add_atmospheric_estimate(system, estimate)
+    write_aosystem(system, path_out)
+
+
+def read_aosystem(path: str | os.PathLike):
+    """`aotpy.AOSystem.read_from_file`, offline, errors as ValueError naming the file."""
+    return _read_system(path)
 
 
 def read_atmospheric_estimate(path: str | os.PathLike, *, uid: str = ESTIMATE_UID,
