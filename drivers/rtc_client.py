@@ -1,0 +1,431 @@
+"""The controller's link to the AO real-time computer: telemetry in, static data on request.
+
+`RTCClient` connects to what the RTC binds (docs/protocol.md): a PUB of AO frames
+(``ao/<telescope>``, section 1) and fringe-tracker measurements (``ft``, section 7, on the
+same socket or on a separate endpoint), and a REP for the static data (section 2). The same
+class talks to the real RTC and to `hil_sim.rtc_emulator.EmulatedRTC`; only the endpoints
+and keys in the config differ.
+
+`receive` assembles one `FrameSet` per AO frame counter, with the frame of every configured
+telescope, and keeps the ledgers exact: for each telescope
+``received == used + sum(dropped by reason)`` after every call. Stream rules:
+
+- a frame is accepted if its counter is above the last accepted counter of its telescope;
+  equal -> ``duplicate``, lower -> ``stale`` (reordered);
+- a set completes when every telescope has its counter; then every pending set with a
+  lower counter can never complete and its frames are dropped as ``incomplete set``;
+- at most ``max_pending_sets`` sets wait; the oldest is dropped (``incomplete set``)
+  beyond that, so a dead telescope cannot grow memory.
+
+A frame counts as ``used`` once accepted; it stays used when its set is delivered and moves
+to dropped if its set is abandoned. Frames waiting in a pending set are in ``used``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import zmq
+
+from drivers.fringe_wire import (
+    FT_TOPIC,
+    FringeWireMeasurement,
+    decode_fringe_measurement,
+)
+from drivers.telemetry_wire import (
+    AOWireFrame,
+    FrameLedger,
+    StaticData,
+    WireError,
+    decode_static_reply,
+    encode_static_request,
+)
+from drivers.zmq_security import LinkSecurity, secure_client
+
+__all__ = ["RTCClient", "RTCLinkError", "FrameSet", "OTHER_TOPICS", "FRINGE_TRACKER"]
+
+#: Ledger keys besides the telescopes; a space cannot occur in a telescope name (topic rule).
+OTHER_TOPICS = "other topics"
+FRINGE_TRACKER = "fringe tracker"
+
+_AO_PREFIX = b"ao/"
+
+
+class RTCLinkError(ConnectionError):
+    """The RTC did not answer, or answered with an error, naming endpoint and telescope."""
+
+
+@dataclass(frozen=True)
+class FrameSet:
+    """The AO frames of every telescope for one frame counter.
+
+    Attributes
+    ----------
+    frame_counter : int
+        The common AO frame counter.
+    frames : dict of str to AOWireFrame
+        One frame per configured telescope, in configuration order. The arrays are
+        read-only views on the received ZeroMQ buffers (no copy); numpy keeps those
+        buffers alive, so they stay valid as long as they are referenced.
+    timestamp_ns : int
+        The latest of the frames' timestamps, ns.
+    """
+
+    frame_counter: int
+    frames: dict[str, AOWireFrame]
+    timestamp_ns: int
+
+
+class RTCClient:
+    """Receiver of AO telemetry and FT measurements, and static-data client.
+
+    Parameters
+    ----------
+    telemetry_endpoint : str
+        The RTC's telemetry PUB, e.g. ``"tcp://rtc:5555"``.
+    static_endpoint : str
+        The RTC's static-data REP.
+    telescopes : sequence of str
+        Configured telescope names (topics ``ao/<name>``), in config order.
+    security : LinkSecurity
+        Client side: with ``curve``, ``client_secret_key_file`` and
+        ``server_public_key_file``.
+    context : zmq.Context, optional
+        Shared context; by default the client makes and terminates its own.
+    stall_timeout_s : float, default 0.1
+        `stalled` is True when no complete frame set arrived for longer than this, s.
+    request_timeout_s : float, default 1.0
+        Wait for one static-data reply, s.
+    request_retries : int, default 3
+        Static-data attempts before `fetch_static` gives up.
+    fringe_endpoint : str, optional
+        A separate PUB of FT measurements; by default they come on the telemetry socket.
+    max_pending_sets : int, default 64
+        Incomplete sets kept waiting for their last frames.
+
+    Attributes
+    ----------
+    ledgers : dict of str to FrameLedger
+        One per telescope, plus `OTHER_TOPICS` (messages with a bad or unknown topic,
+        ``unknown telescope`` for ``ao/<name>`` with a name not configured) and
+        `FRINGE_TRACKER` (FT messages; ``shape mismatch`` also for a number of OPDs other
+        than the configured number of baselines).
+    gaps : dict of str to int
+        Frame counters skipped per telescope: the sum of ``counter - last - 1`` over
+        accepted frames (counted from the first frame; reordered frames show as a gap
+        and then as ``stale``).
+
+    Notes
+    -----
+    Not thread-safe: one thread calls `receive` and `fetch_static` (ZeroMQ sockets may not
+    be shared between threads).
+    """
+
+    def __init__(
+        self,
+        telemetry_endpoint: str,
+        static_endpoint: str,
+        telescopes: Sequence[str],
+        *,
+        security: LinkSecurity,
+        context: zmq.Context | None = None,
+        stall_timeout_s: float = 0.1,
+        request_timeout_s: float = 1.0,
+        request_retries: int = 3,
+        fringe_endpoint: str | None = None,
+        max_pending_sets: int = 64,
+    ) -> None:
+        names = list(telescopes)
+        if not names:
+            raise ValueError("telescopes: at least one telescope is needed")
+        if len(set(names)) != len(names):
+            raise ValueError(f"telescopes: duplicate names in {names}")
+        for name in names:
+            raw = name.encode("ascii", "replace")
+            if not raw or not all(0x21 <= b <= 0x7E for b in raw):
+                raise ValueError(f"telescope name {name!r} must be non-empty printable ASCII without spaces")
+        for label, value in (("stall_timeout_s", stall_timeout_s), ("request_timeout_s", request_timeout_s)):
+            if not value > 0:
+                raise ValueError(f"{label} must be > 0 s, got {value!r}")
+        if int(request_retries) < 1:
+            raise ValueError(f"request_retries must be >= 1, got {request_retries!r}")
+        if int(max_pending_sets) < 1:
+            raise ValueError(f"max_pending_sets must be >= 1, got {max_pending_sets!r}")
+        self.telescopes = tuple(names)
+        #: Baselines of the FT messages: the pairs (i < j) of the telescopes.
+        self.n_baselines = len(names) * (len(names) - 1) // 2
+        self.telemetry_endpoint = telemetry_endpoint
+        self.static_endpoint = static_endpoint
+        self.fringe_endpoint = fringe_endpoint
+        self.security = security
+        self.stall_timeout_s = float(stall_timeout_s)
+        self.request_timeout_s = float(request_timeout_s)
+        self.request_retries = int(request_retries)
+        self.max_pending_sets = int(max_pending_sets)
+
+        self.ledgers: dict[str, FrameLedger] = {name: FrameLedger() for name in names}
+        self.ledgers[OTHER_TOPICS] = FrameLedger()
+        self.ledgers[FRINGE_TRACKER] = FrameLedger()
+        self.gaps: dict[str, int] = {name: 0 for name in names}
+        self._by_topic = {_AO_PREFIX + name.encode("ascii"): name for name in names}
+        self._last: dict[str, int | None] = {name: None for name in names}
+        self._pending: dict[int, dict[str, AOWireFrame]] = {}
+        self._sets_completed = 0
+        self._sets_incomplete = 0
+        self._last_set_s: float | None = None
+
+        self._own_context = context is None
+        self._ctx = zmq.Context() if context is None else context
+        self._req: zmq.Socket | None = None
+        self._subs: list[zmq.Socket] = []
+        try:
+            telemetry = self._sub(telemetry_endpoint, [_AO_PREFIX] + ([] if fringe_endpoint else [FT_TOPIC]))
+            self._subs.append(telemetry)
+            if fringe_endpoint is not None:
+                self._subs.append(self._sub(fringe_endpoint, [FT_TOPIC]))
+        except BaseException:
+            self.close()
+            raise
+        self._poller = zmq.Poller()
+        for s in self._subs:
+            self._poller.register(s, zmq.POLLIN)
+
+    # ------------------------------------------------------------------ telemetry
+
+    def receive(self, timeout_s: float) -> FrameSet | FringeWireMeasurement | None:
+        """The next complete frame set or FT measurement, waiting up to ``timeout_s``.
+
+        Every message read is counted in a ledger; malformed messages are dropped by
+        reason and never raise.
+
+        Parameters
+        ----------
+        timeout_s : float
+            Longest wait, s (0 = only what is already queued).
+
+        Returns
+        -------
+        FrameSet, FringeWireMeasurement or None
+            None if nothing completed within the timeout.
+        """
+        deadline = time.monotonic() + max(0.0, float(timeout_s))
+        while True:
+            # Drain what is queued before sleeping in poll: reading the EVENTS option costs
+            # far less than a poll system call per message at 4 kHz.
+            for sock in self._subs:
+                while sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+                    result = self._handle(self._recv_internal(sock))
+                    if result is not None:
+                        return result
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            self._poller.poll(max(1, int(remaining * 1000 + 0.999)))
+
+    @property
+    def stalled(self) -> bool:
+        """True when no complete frame set arrived for more than ``stall_timeout_s``.
+
+        Wall clock (`time.monotonic`). False before the first set (the link is starting,
+        not stalled). A set counts, not a single frame: P-REx needs every telescope, so one
+        silent telescope stalls the tweeter.
+        """
+        return self._last_set_s is not None and time.monotonic() - self._last_set_s > self.stall_timeout_s
+
+    @property
+    def pending_sets(self) -> int:
+        """Incomplete sets waiting for frames."""
+        return len(self._pending)
+
+    def counters(self) -> dict[str, Any]:
+        """JSON-ready counters for the controller status message (docs/protocol.md section 6).
+
+        Returns
+        -------
+        dict
+            Per telescope ``{"received", "used", "dropped": {reason: n}, "gaps"}``; the same
+            (without gaps) under `OTHER_TOPICS` and `FRINGE_TRACKER`; and ``"frame sets"``:
+            ``{"completed", "incomplete", "pending"}``.
+        """
+        out: dict[str, Any] = {}
+        for name in self.telescopes:
+            out[name] = {**self.ledgers[name].as_dict(), "gaps": self.gaps[name]}
+        out[OTHER_TOPICS] = self.ledgers[OTHER_TOPICS].as_dict()
+        out[FRINGE_TRACKER] = self.ledgers[FRINGE_TRACKER].as_dict()
+        out["frame sets"] = {
+            "completed": self._sets_completed,
+            "incomplete": self._sets_incomplete,
+            "pending": len(self._pending),
+        }
+        return out
+
+    # ------------------------------------------------------------------ static data
+
+    def fetch_static(self, telescope: str) -> StaticData:
+        """Request one telescope's static data (ZeroMQ "lazy pirate" REQ/REP).
+
+        Each attempt waits ``request_timeout_s``; after a timeout the REQ socket is closed
+        and a fresh one connected (a REQ that lost its reply cannot send again). Total wait
+        at most ``request_retries * request_timeout_s``.
+
+        Parameters
+        ----------
+        telescope : str
+            A configured telescope name.
+
+        Returns
+        -------
+        StaticData
+
+        Raises
+        ------
+        ValueError
+            If the telescope is not configured.
+        RTCLinkError
+            After ``request_retries`` timeouts, on an error reply (with the RTC's reason)
+            or on a malformed reply, naming the endpoint and the telescope.
+        """
+        if telescope not in self._last:
+            raise ValueError(f"telescope {telescope!r} is not configured ({', '.join(self.telescopes)})")
+        request = encode_static_request(telescope)
+        for _attempt in range(self.request_retries):
+            req = self._req_socket()
+            req.send(request)
+            if req.poll(int(self.request_timeout_s * 1000)):
+                parts = req.recv_multipart(copy=False)
+                try:
+                    return decode_static_reply(parts)
+                except WireError as exc:
+                    what = "error reply" if exc.reason == "error reply" else f"malformed reply ({exc.reason})"
+                    raise RTCLinkError(
+                        f"static data of {telescope!r} from {self.static_endpoint}: {what}: {exc.detail}"
+                    ) from exc
+            self._drop_req()
+        raise RTCLinkError(
+            f"static data of {telescope!r}: no reply from {self.static_endpoint} "
+            f"after {self.request_retries} attempts of {self.request_timeout_s:g} s"
+        )
+
+    # ------------------------------------------------------------------ lifetime
+
+    def close(self) -> None:
+        """Close the sockets (and the context if the client made it). Idempotent."""
+        self._drop_req()
+        for s in self._subs:
+            if not s.closed:
+                s.close(linger=0)
+        self._subs = []
+        if self._own_context and not self._ctx.closed:
+            self._ctx.term()
+
+    def __enter__(self) -> RTCClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ private: transport
+
+    def _sub(self, endpoint: str, topics: list[bytes]) -> zmq.Socket:
+        s = self._ctx.socket(zmq.SUB)
+        s.linger = 0
+        try:
+            for topic in topics:
+                s.subscribe(topic)
+            secure_client(s, endpoint, self.security)
+            s.connect(endpoint)
+        except BaseException:
+            s.close(linger=0)
+            raise
+        return s
+
+    @staticmethod
+    def _recv_internal(sock: zmq.Socket) -> list[zmq.Frame]:
+        """One queued multipart message, without copying its buffers."""
+        return sock.recv_multipart(zmq.NOBLOCK, copy=False)
+
+    def _req_socket(self) -> zmq.Socket:
+        if self._req is None:
+            req = self._ctx.socket(zmq.REQ)
+            req.linger = 0
+            try:
+                secure_client(req, self.static_endpoint, self.security)
+                req.connect(self.static_endpoint)
+            except BaseException:
+                req.close(linger=0)
+                raise
+            self._req = req
+        return self._req
+
+    def _drop_req(self) -> None:
+        if self._req is not None:
+            self._req.close(linger=0)
+            self._req = None
+
+    # ------------------------------------------------------------------ private: stream logic
+
+    def _handle(self, parts: list[zmq.Frame]) -> FrameSet | FringeWireMeasurement | None:
+        """Count one message in its ledger; a completed set or FT measurement, else None."""
+        topic = parts[0].bytes if parts else b""
+        name = self._by_topic.get(topic)
+        if name is not None:
+            frame = self.ledgers[name].decode(parts)
+            return None if frame is None else self._assemble(name, frame)
+        if topic == FT_TOPIC:
+            return self._fringe(parts)
+        other = self.ledgers[OTHER_TOPICS]
+        if not parts:
+            other.drop("missing frames")
+        elif topic.startswith(_AO_PREFIX) and len(topic) > len(_AO_PREFIX) and all(0x21 <= b <= 0x7E for b in topic[3:]):
+            other.drop("unknown telescope")
+        else:
+            other.drop("bad topic")
+        return None
+
+    def _fringe(self, parts: list[zmq.Frame]) -> FringeWireMeasurement | None:
+        ledger = self.ledgers[FRINGE_TRACKER]
+        try:
+            measurement = decode_fringe_measurement(parts)
+        except WireError as exc:
+            ledger.drop(exc.reason)
+            return None
+        if measurement.opd_m.size != self.n_baselines:
+            ledger.drop("shape mismatch")
+            return None
+        # FrameLedger.decode is the AO decoder; count a decoded FT message the same way.
+        ledger.received += 1
+        ledger.decoded += 1
+        ledger.used += 1
+        return measurement
+
+    def _assemble(self, name: str, frame: AOWireFrame) -> FrameSet | None:
+        n = frame.counter
+        last = self._last[name]
+        if last is not None and n <= last:
+            self.ledgers[name].reject("duplicate" if n == last else "stale")
+            return None
+        if last is not None and n > last + 1:
+            self.gaps[name] += n - last - 1
+        self._last[name] = n
+        pending = self._pending.setdefault(n, {})
+        pending[name] = frame
+        if len(pending) < len(self.telescopes):
+            if len(self._pending) > self.max_pending_sets:
+                self._abandon(min(self._pending))
+            return None
+        del self._pending[n]
+        for older in [c for c in self._pending if c < n]:
+            self._abandon(older)
+        self._sets_completed += 1
+        self._last_set_s = time.monotonic()
+        frames = {t: pending[t] for t in self.telescopes}
+        return FrameSet(n, frames, max(f.timestamp_ns for f in frames.values()))
+
+    def _abandon(self, counter: int) -> None:
+        """Drop a set that can no longer complete; its frames go to ``incomplete set``."""
+        for telescope in self._pending.pop(counter):
+            self.ledgers[telescope].reject("incomplete set")
+        self._sets_incomplete += 1
