@@ -256,7 +256,7 @@ def resolve_settings(config: Config, mode: str, woofer_gain: float | None, cross
     if mode != "open" and woofer_gain is None:
         if open_result is None:
             raise ValueError("tuning the woofer needs the open-loop run of the same seed (open_result)")
-        tuning = tune_from_open_loop(config, open_result, mode == "prex+woofer", _ft_noise_rms(config, seed))
+        tuning = tune_from_open_loop(config, open_result, mode == "prex+woofer", ft_noise_rms_m(config, seed))
         woofer_gain = tuning.gain
         if mode == "prex+woofer" and crossover_hz is None:
             crossover_hz = float(tuning.crossover_hz)
@@ -428,7 +428,7 @@ def _incidence(plant: HILPlant) -> np.ndarray:
     return np.stack([plant.geometry.opd_m(eye[:, j]) for j in range(n)], axis=1)
 
 
-def _ft_noise_rms(config: Config, seed: int | None) -> float:
+def ft_noise_rms_m(config: Config, seed: int | None) -> float:
     """FT noise per measurement, m rms, as the plant's fringe tracker is configured."""
     ft = config.fringe_tracker
     noise = getattr(ft, "noise_rms_m", None)

@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from prex_ctrl.cli.wind_command import _json_safe, pol_slopes_of
+from prex_ctrl.cli.wind_command import json_safe, pol_slopes_of
 
 #: Columns of the CSV, in order.
 COLUMNS = (
@@ -447,7 +447,7 @@ def run(args: argparse.Namespace) -> int:
                   progress=lambda path: bar.step(Path(path).name))
     summary = summarise(rows)
     if args.json:
-        text = json.dumps(_json_safe({"rows": rows, "summary": summary,
+        text = json.dumps(json_safe({"rows": rows, "summary": summary,
                                       "options": asdict(options)}), indent=2)
     else:
         text = to_csv(rows)

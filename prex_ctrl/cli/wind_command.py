@@ -25,7 +25,7 @@ def register(commands: argparse._SubParsersAction) -> None:
             "and fit the wind of the strongest moving peak (Perera et al. 2021, sec. 4)."
         ),
     )
-    parser.add_argument("file", help="telemetry file (.npz or AOT FITS)")
+    parser.add_argument("file", help="telemetry file (.npz or AOT FITS) or ESO loop-data folder")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument(
         "--start-s", type=float, default=0.0, help="start of the analysed data, s (default 0)"
@@ -51,23 +51,23 @@ def pol_slopes_of(record) -> np.ndarray:
     )
 
 
-def _json_safe(value: Any) -> Any:
+def json_safe(value: Any) -> Any:
     """NaN and inf become null: JSON has no such numbers."""
     if isinstance(value, float) and not math.isfinite(value):
         return None
     if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
+        return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     if isinstance(value, np.generic):
-        return _json_safe(value.item())
+        return json_safe(value.item())
     return value
 
 
 def wind_json(estimate: WindEstimate, file: str) -> str:
     """The ``--json`` object (DESIGN.md contract keys first)."""
     payload = {"file": file, **estimate.to_dict()}
-    return json.dumps(_json_safe(payload), indent=2)
+    return json.dumps(json_safe(payload), indent=2)
 
 
 def format_table(estimate: WindEstimate, file: str) -> str:

@@ -1,0 +1,169 @@
+"""``prex layers FILE``: the turbulent layers of one telescope's telemetry and the P-REx verdict.
+
+The covariance maps of the POL slopes at offsets up to 0.48 s, the layers tracked through
+them (:func:`prex_ctrl.layer_detection.detect_layers`: speed, direction and strength per
+layer) and the verdict of Perera et al. (2021) sec. 4.2: a single dominant layer (P-REx
+usable), multiple strong layers, or the single-layer wind fit's reason why not (e.g. a peak
+too central: a too slow layer or dome seeing; :func:`prex_ctrl.layer_detection.classify_wind`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+import numpy as np
+
+from prex_ctrl.cli.wind_command import json_safe, pol_slopes_of
+from prex_ctrl.covariance_map import covariance_maps
+from prex_ctrl.layer_detection import LayerReport, classify_wind, default_layer_lags, detect_layers
+from prex_ctrl.subaperture_geometry import fully_illuminated_mask
+from prex_ctrl.wind_fit import WindEstimate, choose_binning, estimate_wind
+
+__all__ = ["analyse_layers", "format_table", "layers_dict", "register", "run"]
+
+#: Fastest wind the offsets and the binning are designed for, m/s (as ``prex wind``).
+MAX_SPEED_M_S = 25.0
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    """Add the ``layers`` sub-command."""
+    parser = commands.add_parser(
+        "layers",
+        help="turbulent layers from a telemetry file: covariance-map montage, layer table, verdict",
+        description=(
+            "Form the spatio-temporal covariance maps of one telescope's POL slopes (project "
+            ".npz or AOT FITS) for increasing offsets dt (up to 0.48 s), find the peaks that move "
+            "with the wind in every map, track them into layers (speed, direction, strength) and "
+            "give the verdict of Perera et al. 2021 sec. 4.2: a single dominant layer (P-REx "
+            "usable), multiple strong layers, or why the wind fit fails (e.g. peak too central: "
+            "a slow layer or dome seeing)."
+        ),
+        epilog=(
+            "examples:\n"
+            "  prex layers run_U1.npz --figure layers_U1.png\n"
+            "  prex layers run_U1_aot.fits --json\n"
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("file", help="telemetry file (.npz or AOT FITS)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--figure", metavar="PATH", help="write the covariance-map montage to this .png")
+    parser.add_argument("--all-subapertures", action="store_true",
+                        help="use the partly illuminated edge subapertures too")
+    parser.add_argument("--maps", type=int, default=12, help="maps in the montage (default 12, at least 2)")
+    parser.set_defaults(run=run)
+
+
+def analyse_layers(record, all_subapertures: bool = False) -> tuple[LayerReport, WindEstimate, np.ndarray, np.ndarray]:
+    """Layers, the classified wind estimate and the maps of one telemetry record.
+
+    Parameters
+    ----------
+    record : TelemetryRecord
+        One telescope's telemetry.
+    all_subapertures : bool
+        Keep the partly illuminated subapertures (default: the fully lit ones only).
+
+    Returns
+    -------
+    report : LayerReport
+    estimate : WindEstimate
+        The single-layer wind with the layer triage (:func:`classify_wind`).
+    maps : ndarray, shape (n_lags, 2N - 1, 2N - 1)
+        Covariance maps, (m/m)^2, one per offset of ``lags``.
+    lags : ndarray of int
+        Offsets of the maps, frames (0 first).
+    """
+    pol = pol_slopes_of(record)
+    mask = record.subap_mask
+    if not all_subapertures:
+        diameter = record.telescope_diameter_m
+        mask = fully_illuminated_mask(mask, diameter, record.central_obstruction_m if diameter else None)
+        pol = np.where(mask, pol, np.nan)
+    rate, pitch = record.frame_rate_hz, record.subap_pitch_m
+    binning = choose_binning(rate, pitch, MAX_SPEED_M_S, None)
+    lags = default_layer_lags(rate, pitch, pol.shape[0], binning=binning, max_speed_m_s=MAX_SPEED_M_S)
+    if len(lags) == 0:
+        raise ValueError(f"{pol.shape[0]} frames ({pol.shape[0] / rate:.3g} s) are too few for any temporal offset")
+    report = detect_layers(pol, mask, rate, pitch, lags, binning=binning, max_speed_m_s=MAX_SPEED_M_S)
+    lags = np.array([lp.lag_frames for lp in report.lags], dtype=np.int64)
+    maps = covariance_maps(pol, mask, lags, binning=binning, dtype=np.float32)
+    estimate = classify_wind(estimate_wind(pol, mask, rate, pitch), report)
+    return report, estimate, maps, lags
+
+
+def verdict(report: LayerReport, estimate: WindEstimate) -> str:
+    """One phrase: the layer classification, or the wind fit's reason when no layer was tracked."""
+    if report.classification == "single":
+        return "single dominant layer"
+    if report.classification == "multiple":
+        return "multiple strong layers"
+    if estimate.quality != "ok":
+        return f"no layer tracked ({estimate.quality})"
+    return "no layer tracked"
+
+
+def layers_dict(report: LayerReport, estimate: WindEstimate, file: str, figure: str | None = None) -> dict:
+    """The ``--json`` object: verdict, layers (strongest first), static layer, triage numbers, per-offset peaks."""
+    return json_safe({
+        "file": file,
+        "verdict": verdict(report, estimate),
+        "classification": report.classification,
+        "quality": estimate.quality,
+        "layers": report.layers,
+        "static_layer": report.static_layer,
+        "dominant_share": report.dominant_share,
+        "second_ratio": report.second_ratio,
+        "single_layer_error": report.single_layer_error,
+        "wind": {"speed_m_s": estimate.speed_m_s, "direction_deg": estimate.direction_deg,
+                 "speed_err_m_s": estimate.speed_err_m_s, "direction_err_deg": estimate.direction_err_deg},
+        "lags": [lp.to_dict() for lp in report.lags],
+        "figure": figure,
+    })
+
+
+def format_table(report: LayerReport, estimate: WindEstimate, file: str) -> str:
+    """The layer table and the verdict."""
+    lines = [f"{file}: {verdict(report, estimate)} (wind fit quality: {estimate.quality})"]
+    if report.layers:
+        lines.append(f"  {'layer':<6}{'speed m/s':>14}{'direction deg':>16}{'strength':>10}{'relative':>10}{'offsets':>9}")
+        for k, layer in enumerate(report.layers):
+            lines.append(
+                f"  {k + 1:<6}{layer['speed_m_s']:>8.2f} +-{layer['speed_err_m_s']:<4.2f}"
+                f"{layer['direction_deg']:>10.1f} +-{layer['direction_err_deg']:<4.1f}"
+                f"{layer['strength']:>10.2f}{layer['relative_strength']:>10.2f}{layer['n_lags_seen']:>9d}")
+    static = report.static_layer
+    if static is not None:
+        kind = "dome seeing" if static.get("dome_seeing") else f"a layer slower than {static['max_speed_m_s']:.1f} m/s"
+        lines.append(f"  static peak near the centre ({kind}): strength {static['strength']:.2f}")
+    if math.isfinite(report.dominant_share):
+        lines.append(f"  strongest layer's share {report.dominant_share:.2f}, second/strongest "
+                     f"{report.second_ratio:.2f}, single-wind piston-rate error {report.single_layer_error * 100:.0f} %")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from drivers.telemetry_reader import read_telemetry
+
+    if args.maps < 2:
+        raise ValueError(f"--maps {args.maps}: at least 2")
+    if args.figure and not args.figure.lower().endswith(".png"):  # before minutes of work, not after
+        raise ValueError(f"--figure {args.figure}: expected a .png file")
+    record = read_telemetry(args.file)
+    print("prex layers: covariance maps and layer tracking ...", file=sys.stderr, flush=True)
+    report, estimate, maps, lags = analyse_layers(record, args.all_subapertures)
+    figure = None
+    if args.figure:
+        from prex_ctrl.reporting.layer_plots import plot_layer_montage
+
+        figure = str(plot_layer_montage(maps, lags, report, args.figure, title=args.file, max_maps=args.maps))
+    if args.json:
+        print(json.dumps(layers_dict(report, estimate, args.file, figure), indent=2))
+    else:
+        print(format_table(report, estimate, args.file))
+        if figure:
+            print(f"figure: {figure}")
+    return 0
