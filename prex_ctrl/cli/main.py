@@ -8,6 +8,9 @@ from collections.abc import Sequence
 
 from prex_ctrl import __version__
 from prex_ctrl.cli import hil_command, wind_command
+from prex_ctrl.cli import run_command
+from prex_ctrl.cli import layers_command, replay_command, tune_command
+from prex_ctrl.cli import survey_command
 
 DESCRIPTION = """\
 prex-ctrl: P-REx fringe stabilisation for long-baseline interferometers.
@@ -22,6 +25,11 @@ examples:
   prex hil --config three_layer --seconds 10
   prex wind run_U1.npz            wind of the dominant layer, as a table
   prex wind run_U1_aot.fits --json   the same as one JSON object
+  prex run --config site.toml     the production loop on the [links] endpoints of site.toml
+  prex layers run_U1.npz --figure layers.png   covariance-map montage, layer table, verdict
+  prex replay run_U1.npz run_U2.npz --report figs   P-REx offline vs the FT and the truth
+  prex tune --config fringe_tracker_faint --report tuning   woofer gain and P-REx crossover
+  prex survey nights/ --csv survey.csv   wind, layers, usable? for every file and ESO folder
 """
 
 
@@ -35,6 +43,11 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
     hil_command.register(commands)
     wind_command.register(commands)
+    run_command.register(commands)
+    layers_command.register(commands)
+    replay_command.register(commands)
+    tune_command.register(commands)
+    survey_command.register(commands)
     return parser
 
 

@@ -1,0 +1,88 @@
+"""``prex run``: the production loop against the endpoints and drivers of a config."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+
+from prex_ctrl.config import load_config
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    """Add the ``run`` sub-command."""
+    parser = commands.add_parser(
+        "run",
+        help="the production loop: RTC telemetry in, P-REx + woofer, delay-line setpoints out",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=(
+            "Connect to the AO real-time computer(s) and the delay-line actuators named in the "
+            "config's [links] table and run the two-stage controller of its [controller] table "
+            "until interrupted (Ctrl-C) or for --seconds. The same code drives the HIL plant "
+            "(`prex hil`) and the telescope: only endpoints and driver names differ.\n\n"
+            "Safety: telemetry silent for links.stall_timeout_s freezes P-REx and holds the delay "
+            "lines; actuator faults (send failures beyond links.send_retries, bus-off, a silent or "
+            "faulty line) put them in the safe state; on exit they are left holding.\n\n"
+            "Status: a JSON object on links.status_endpoint (topic b'status', docs/protocol.md "
+            "section 6) at links.status_rate_hz, and one summary line per second on stderr."
+        ),
+    )
+    parser.add_argument("--config", required=True, help="preset name or TOML file with [links] and [controller]")
+    parser.add_argument("--seconds", type=float, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
+    parser.add_argument("--mode", choices=("open", "woofer", "prex+woofer"), default=None,
+                        help="overrides controller.mode")
+    parser.add_argument("--json", action="store_true", help="print the final status as one JSON object")
+    parser.set_defaults(run=run)
+
+
+def _summary(status: dict) -> str:
+    rtc = status["counters"]["rtc"]
+    used = rtc.get("frame sets", {}).get("completed", 0)
+    winds = ", ".join(f"{n} {w['speed_m_s']:.1f} m/s {w['direction_deg']:.0f} deg"
+                      for n, w in status["wind"].items() if w.get("speed_m_s") is not None)
+    return f"frame {status['frame_counter']:>8}  {status['verdict']:<28} frame sets {used:>8}  {winds}"
+
+
+def run(args: argparse.Namespace) -> int:
+    from prex_ctrl.cli.realtime_loop import ControllerNode
+
+    overrides = {} if args.mode is None else {"controller.mode": args.mode}
+    config = load_config(args.config, overrides=overrides)
+    if args.seconds is not None and not args.seconds > 0:
+        raise ValueError(f"--seconds {args.seconds}: must be positive")
+    ctl = config.controller
+    stop = {"now": False}
+
+    def interrupt(signum, frame):  # noqa: ARG001 - signal handler signature
+        stop["now"] = True
+
+    previous = signal.signal(signal.SIGINT, interrupt)
+    signal.signal(signal.SIGTERM, interrupt)
+    try:
+        with ControllerNode(config, ctl.mode, ctl.woofer_gain, ctl.crossover_hz,
+                            pipeline_options={"wind_window_s": ctl.wind_window_s,
+                                              "wind_every_s": ctl.wind_every_s},
+                            record=False) as node:
+            print(f"prex run: {config.name}, mode {ctl.mode}, telemetry {config.links.telemetry_endpoint}, "
+                  f"actuator {config.links.actuator}", file=sys.stderr)
+            node.wait_ready(timeout_s=config.links.request_timeout_s * config.links.request_retries + 5.0)
+            start = time.monotonic()
+            next_line = start + 1.0
+            while not stop["now"]:
+                node.run(duration_s=0.2)
+                now = time.monotonic()
+                if now >= next_line:
+                    print(_summary(node.status()), file=sys.stderr, flush=True)
+                    next_line = now + 1.0
+                if args.seconds is not None and now - start >= args.seconds:
+                    break
+            final = node.status()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if args.json:
+        print(json.dumps(final, indent=2))
+    else:
+        print(_summary(final))
+    return 0
