@@ -28,6 +28,7 @@ from timing import timed
 
 from prex_ctrl.covariance_map import StreamingCovariance, covariance_maps
 from prex_ctrl.pol_slopes import PolSlopeReconstructor, pol_slopes_batch
+from prex_ctrl.subaperture_geometry import illuminated_centroids
 from prex_ctrl.wind_fit import default_binning, default_lags, estimate_wind, fit_wind
 
 
@@ -106,6 +107,9 @@ def main() -> None:
           f"+- {est.direction_err_deg:.1f} deg ({est.quality})")
     print(f"  {'':58s} {'median':>12s}  [10 % .. 90 %]")
     row(f"estimate_wind, default (binning {binning}, {lags.size} lags)", timed(lambda: estimate_wind(pol, mask, rate, pitch), reps))
+    offsets, _ = illuminated_centroids(mask, n * pitch, 0.14 * n * pitch)
+    row("estimate_wind, default, at lit centroids (position_offsets)",
+        timed(lambda: estimate_wind(pol, mask, rate, pitch, position_offsets=offsets), reps))
     row(f"estimate_wind, binning 1 ({lags1.size} lags)", timed(lambda: estimate_wind(pol, mask, rate, pitch, lags1, binning=1), reps))
     row(f"covariance_maps, binning {binning}, gemm", timed(lambda: covariance_maps(pol, mask, lags, binning=binning), reps), per=lags.size)
     row("covariance_maps, binning 1, gemm", timed(lambda: covariance_maps(pol, mask, lags1), reps), per=lags1.size)

@@ -91,6 +91,7 @@ __all__ = [
     "check_lags",
     "covariance_maps",
     "map_separations",
+    "separation_offsets",
     "zero_lag_variance",
 ]
 
@@ -104,6 +105,10 @@ CONSTANT_RELATIVE_VARIANCE = 1e-10
 
 # Above this many valid subapertures the FFT method beats per-pair GEMMs (V^2 grows as N^4).
 _GEMM_MAX_VALID = 160
+# Up to this grid size the streaming update transforms a frame by a direct, separable DFT in
+# numba: for 9x9 (P = 18) ~2 us against ~10 us for scipy.fft.rfftn, nearly all call overhead.
+# Its cost grows as N P^2 per axis, so larger grids keep the FFT.
+_DFT_MAX_N = 16
 
 
 # --------------------------------------------------------------------------- validation
@@ -176,7 +181,15 @@ class _Geometry:
         # Subaperture pairs per separation, one frame, one axis: corr(M, M).
         self.pair_counts = np.rint(self.extract(self.mask_hat * np.conj(self.mask_hat)))
         self._bins: NDArray[np.int64] | None = None
-        for array in (self.mask, self.iy, self.ix, self.ext, self.mask_hat, self.pair_counts):
+        # Twiddle tables of the direct DFT (streaming, small grids): see _grid_dft.
+        self.dft = self.n <= _DFT_MAX_N
+        m = np.arange(self.n)
+        col = 2 * np.pi * m[:, None] * np.arange(self.pr)[None, :] / self.p  # (N, Pr)
+        row = 2 * np.pi * np.arange(self.p // 2 + 1)[:, None] * m[None, :] / self.p  # (P/2 + 1, N)
+        self.col_tab = np.ascontiguousarray(np.concatenate([np.cos(col), -np.sin(col)], axis=1))
+        self.row_tab = np.ascontiguousarray(np.stack([np.cos(row), np.sin(row)], axis=1))
+        for array in (self.mask, self.iy, self.ix, self.ext, self.mask_hat, self.pair_counts, self.col_tab,
+                      self.row_tab):
             array.setflags(write=False)  # shared through the cache below
 
     def grid(self, vectors: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -228,6 +241,47 @@ def map_separations(n: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     d = np.arange(-(n - 1), n)
     dy, dx = np.meshgrid(d, d, indexing="ij")
     return dx, dy
+
+
+def separation_offsets(subap_mask: ArrayLike, position_offsets: ArrayLike) -> NDArray[np.float64]:
+    """Mean true separation minus grid separation of every map pixel, subapertures.
+
+    A map pixel averages the pairs (p, q) with grid separation
+    d = r_q - r_p; when subaperture p effectively measures at r_p + o_p (the
+    centroid of its lit part, :func:`prex_ctrl.subaperture_geometry.illuminated_centroids`),
+    the pixel's true mean separation is d + e(d) with
+
+        e(d) = mean_{(p, q): r_q - r_p = d} (o_q - o_p),
+
+    the mean over the pairs that the map weights equally (no dropouts).
+
+    Parameters
+    ----------
+    subap_mask : array_like of bool, shape (N, N)
+        Subapertures the maps are formed from.
+    position_offsets : array_like, shape (2, N, N)
+        (dx, dy) of each subaperture's effective position from its grid
+        position, subapertures.
+
+    Returns
+    -------
+    ndarray, shape (2, 2N - 1, 2N - 1)
+        e_x, e_y per map pixel (layout of :func:`map_separations`); 0 where no pair.
+    """
+    geom = _geometry(_check_mask(subap_mask))
+    offsets = _check_real("position_offsets", position_offsets)
+    if offsets.shape != (2, geom.n, geom.n):
+        raise ValueError(f"position_offsets: expected shape (2, {geom.n}, {geom.n}), got {offsets.shape}")
+    out = np.zeros((2, geom.size, geom.size))
+    counts = geom.pair_counts
+    for axis in range(2):
+        o = offsets[axis, geom.iy, geom.ix]
+        if not np.all(np.isfinite(o)):
+            raise ValueError("position_offsets: non-finite offset of a valid subaperture")
+        diff = (o[None, :] - o[:, None]).ravel()  # pair (p, q) at row p, column q: o_q - o_p
+        total = np.bincount(geom.bins, weights=diff, minlength=geom.size**2).reshape(geom.size, geom.size)
+        out[axis] = np.where(counts > 0, total / np.where(counts > 0, counts, 1.0), 0.0)
+    return out
 
 
 # --------------------------------------------------------------------------- numba kernels
@@ -445,6 +499,84 @@ def _stage_frame(frame, iy, ix, f_out, v_out, grid_buf, ring_f, front_slot):
             grid_buf[0, c, iy[k], ix[k]] = f_out[c, k]
             if front_slot >= 0:
                 grid_buf[1, c, iy[k], ix[k]] = ring_f[front_slot, c, k]
+    return drop
+
+
+@njit(cache=True, fastmath=True)
+def _grid_dft(values, iy, ix, col_tab, row_tab, rows, acc, out):  # pragma: no cover - numba
+    """rfft2 of the zero-padded P x P grid holding ``values`` (2, V) at (iy, ix): out (2, P, Pr).
+
+    Separable, sparse and real where it can be: the half-spectrum along each
+    grid row from its valid subapertures only (V Pr products), then the DFT
+    along the N data rows with output rows u and P - u formed together (their
+    twiddles are conjugate), ~N P Pr real products per part; the zero padding
+    costs nothing.  Both axes and the real and imaginary parts share one
+    contiguous row of 4 Pr numbers, so the inner loops are long enough to
+    vectorise.  Tables: ``col_tab`` (N, 2 Pr) = [cos, -sin](2 pi j w / P);
+    ``row_tab`` (P // 2 + 1, 2, N) = [cos, sin](2 pi i u / P).  Scratch:
+    ``rows`` (N, 4 Pr), ``acc`` (2, 4 Pr).  Equals
+    ``scipy.fft.rfftn(grid, axes=(-2, -1))`` to round-off.
+    """
+    n, pr2 = col_tab.shape
+    pr = pr2 // 2
+    width = 2 * pr2
+    p = out.shape[1]
+    rows[:, :] = 0.0
+    for c in range(2):
+        off = c * pr2
+        for k in range(iy.shape[0]):
+            a = values[c, k]
+            row = rows[iy[k]]
+            twiddle = col_tab[ix[k]]
+            for w in range(pr2):
+                row[off + w] += a * twiddle[w]
+    x = acc[0]
+    y = acc[1]
+    for u in range(row_tab.shape[0]):
+        x[:] = 0.0
+        y[:] = 0.0
+        for i in range(n):
+            cu = row_tab[u, 0, i]
+            su = row_tab[u, 1, i]
+            row = rows[i]
+            for w in range(width):
+                x[w] += row[w] * cu
+                y[w] += row[w] * su
+        # F[u] = X - i Y and F[P - u] = X + i Y, with X = sum_i R_i cos, Y = sum_i R_i sin.
+        mirror = 0 < u and 2 * u != p
+        for c in range(2):
+            off = c * pr2
+            for w in range(pr):
+                xr = x[off + w]
+                xi = x[off + pr + w]
+                yr = y[off + w]
+                yi = y[off + pr + w]
+                out[c, u, w] = complex(xr + yi, xi - yr)
+                if mirror:
+                    out[c, p - u, w] = complex(xr - yi, xi + yr)
+
+
+@njit(cache=True)
+def _stage_dft(frame, iy, ix, f_out, v_out, ring_f, front_slot, col_tab, row_tab, rows, acc, spectra):
+    """As :func:`_stage_frame`, but transforms in place by :func:`_grid_dft`.
+
+    spectra[0] <- spectrum of the new frame; spectra[1] <- that of ring_f[front_slot]
+    when front_slot >= 0.  Returns True when a subaperture inside the mask is not finite.
+    """
+    drop = False
+    for c in range(2):
+        for k in range(iy.shape[0]):
+            a = frame[c, iy[k], ix[k]]
+            if np.isfinite(a):
+                f_out[c, k] = a
+                v_out[c, k] = True
+            else:
+                f_out[c, k] = 0.0
+                v_out[c, k] = False
+                drop = True
+    _grid_dft(f_out, iy, ix, col_tab, row_tab, rows, acc, spectra[0])
+    if front_slot >= 0:
+        _grid_dft(ring_f[front_slot], iy, ix, col_tab, row_tab, rows, acc, spectra[1])
     return drop
 
 
@@ -872,9 +1004,11 @@ class StreamingCovariance:
 
     Notes
     -----
-    Per frame: one zero-padded 2-D FFT of the new frame (sliding windows longer
-    than 2 max lag + 1 also re-transform one window frame, instead of keeping
-    W spectra: 210 MB for 40x40 over 2000 frames) and, per lag, one product
+    Per frame: one zero-padded 2-D transform of the new frame (sliding windows
+    longer than 2 max lag + 1 also re-transform one window frame, instead of
+    keeping W spectra: 210 MB for 40x40 over 2000 frames) - a direct sparse DFT
+    in numba up to 16x16 (~2 us for 9x9, where scipy.fft's call overhead alone
+    is ~10 us), an FFT above - and, per lag, one product
     conj(F_{n-L}) F_n added (and, sliding, the oldest pair's subtracted).  The
     mean-removed maps are assembled at read time (module docstring), in
     O(n_lags P^2 log P) plus the window's dropout frames.  Sliding sums are
@@ -963,6 +1097,9 @@ class StreamingCovariance:
         self._scratch_f = np.zeros((2, g.v))
         self._scratch_v = np.zeros((2, g.v), dtype=bool)
         self._grid_buf = np.zeros((2, 2, g.p, g.p))
+        self._spectra = np.zeros((2, 2, g.p, g.pr), dtype=np.complex128)  # direct-DFT output
+        self._dft_rows = np.zeros((g.n, 4 * g.pr))  # _grid_dft's scratch
+        self._dft_acc = np.zeros((2, 4 * g.pr))
         if self._window == "sliding":
             self._f_front = np.zeros_like(self._f_new)
         else:
@@ -974,6 +1111,7 @@ class StreamingCovariance:
             self._delta_hat = np.zeros((n_lags, g.p, g.pr), dtype=np.complex128)
             self._dd_hat = np.zeros((n_lags, g.p, g.pr), dtype=np.complex128)
             self._any_drop = False
+            self._last_drop = -1  # the latest frame with a dropout (-1: none yet)
 
     def update(self, pol_frame: ArrayLike) -> None:
         """Add one frame of POL slopes.
@@ -995,16 +1133,15 @@ class StreamingCovariance:
             m = self._max_lag
             # A window longer than 2 m + 1 re-transforms the frame entering its first m + 1.
             front = (n - w + 1 + m) % w if (n >= w and w - 1 - m > m) else -1
-            drop = _stage_frame(frame, g.iy, g.ix, self._scratch_f, self._scratch_v, self._grid_buf,
-                                self._ring_f, front)
-            spectra = sfft.rfftn(self._grid_buf[: 1 if front < 0 else 2], axes=(-2, -1))
+            drop, spectra = self._stage(frame, front)
             _sliding_accumulate(n, w, m, self._lags, self._scratch_f, self._scratch_v, drop, spectra,
                                 self._ring_f, self._ring_v, self._ring_drop, self._f_new, self._f_front,
                                 self._sums, self._p_acc)
         else:
-            drop = _stage_frame(frame, g.iy, g.ix, self._scratch_f, self._scratch_v, self._grid_buf,
-                                self._ring_f, -1)
-            spectra = sfft.rfftn(self._grid_buf[0], axes=(-2, -1))
+            drop, spectra = self._stage(frame, -1)
+            spectra = spectra[0]
+            if drop:
+                self._last_drop = n
             if self._any_drop:
                 self._delta_hat *= self._lam
                 self._dd_hat *= self._lam
@@ -1015,8 +1152,22 @@ class StreamingCovariance:
             self._exponential_dropouts(n)
         self._n = n + 1
 
+    def _stage(self, frame: NDArray[np.float64], front: int) -> tuple[bool, NDArray[np.complex128]]:
+        """Stage the new frame (values, validity) and transform it, and ring slot ``front``
+        when >= 0: (dropout flag, spectra (1 or 2, 2, P, Pr))."""
+        g = self._geom
+        if g.dft:
+            drop = _stage_dft(frame, g.iy, g.ix, self._scratch_f, self._scratch_v, self._ring_f, front,
+                              g.col_tab, g.row_tab, self._dft_rows, self._dft_acc, self._spectra)
+            return drop, self._spectra
+        drop = _stage_frame(frame, g.iy, g.ix, self._scratch_f, self._scratch_v, self._grid_buf,
+                            self._ring_f, front)
+        return drop, sfft.rfftn(self._grid_buf[: 1 if front < 0 else 2], axes=(-2, -1))
+
     def _exponential_dropouts(self, n: int) -> None:
         """Dropout corrections of the pairs completed by frame n, with the current mean."""
+        if self._last_drop < n - self._max_lag:  # no frame of these pairs has a dropout
+            return
         r = self._ring_f.shape[0]
         lags = self._lags
         partners = n - lags

@@ -54,7 +54,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from prex_ctrl.covariance_map import batch_maps, check_lags
+from prex_ctrl.covariance_map import batch_maps, check_lags, separation_offsets
 from prex_ctrl.gaussian_fit import POSITIVE_WIDTH, fit_gaussian_2d, lm_fit_gaussians
 
 __all__ = [
@@ -284,9 +284,12 @@ def interior_mask(image, margin):
 
 
 @njit(cache=True)
-def _fit_window(image, row, col, half, max_iter):
+def _fit_window(image, offsets, row, col, half, max_iter):
     """Gaussian fit on the finite pixels of the window around (row, col), in window coordinates.
 
+    Pixel (i, j) sits at (j - col + offsets[0, i, j], i - row + offsets[1, i, j]):
+    ``offsets`` (2, size, size) are the true minus grid separations
+    (:func:`prex_ctrl.covariance_map.separation_offsets`; zeros for the grid).
     Values are scaled to O(1) for the fit and back.  Returns (params, cov, ok).
     """
     size = image.shape[0]
@@ -301,8 +304,8 @@ def _fit_window(image, row, col, half, max_iter):
         for j in range(c0, c1):
             v = image[i, j]
             if np.isfinite(v):
-                x[n] = j - col
-                y[n] = i - row
+                x[n] = j - col + offsets[0, i, j]
+                y[n] = i - row + offsets[1, i, j]
                 z[n] = v
                 n += 1
     params = np.full(6, np.nan)
@@ -335,13 +338,13 @@ def _fit_window(image, row, col, half, max_iter):
 
 
 @njit(cache=True)
-def _fit_peak(image, row, col, half, max_iter):
+def _fit_peak(image, offsets, row, col, half, max_iter):
     """Fit around (row, col); re-centre the window (twice at most) when the fit lands off the pixel.
 
     Returns (ok, fitted row, fitted column, params, cov).
     """
     size = image.shape[0]
-    params, cov, ok = _fit_window(image, row, col, half, max_iter)
+    params, cov, ok = _fit_window(image, offsets, row, col, half, max_iter)
     for _ in range(2):
         if not ok:
             break
@@ -351,7 +354,7 @@ def _fit_peak(image, row, col, half, max_iter):
             break
         if not np.isfinite(image[new_row, new_col]):
             break
-        p2, c2, ok2 = _fit_window(image, new_row, new_col, half, max_iter)
+        p2, c2, ok2 = _fit_window(image, offsets, new_row, new_col, half, max_iter)
         if not ok2:
             break
         row, col, params, cov = new_row, new_col, p2, c2
@@ -371,7 +374,7 @@ _CODE_QUALITY = {
 
 
 @njit(cache=True)
-def _lag_analysis(image, margin, min_distance, half, min_value, multi_ratio):
+def _lag_analysis(image, offsets, margin, min_distance, half, min_value, multi_ratio):
     """Peak choice, fit and verdict code for one map (see :func:`_analyse_lag`).
 
     Returns (code, fitted, rows, cols, vals, rivals, fitted row, fitted column,
@@ -406,7 +409,7 @@ def _lag_analysis(image, margin, min_distance, half, min_value, multi_ratio):
             and math.hypot(rows[m] - centre, cols[m] - centre) >= min_distance
         )
     rivals = np.flatnonzero(chosen)
-    ok, fy, fx, params, cov = _fit_peak(image, r0, c0, half, 100)
+    ok, fy, fx, params, cov = _fit_peak(image, offsets, r0, c0, half, 100)
     if not ok:
         return _CODE_FIT, False, rows, cols, vals, rivals, np.nan, np.nan, params, err
     err[0] = math.sqrt(max(cov[1, 1], 0.0))
@@ -492,6 +495,7 @@ def _analyse_lag(
     half: int,
     min_fraction: float,
     multi_ratio: float,
+    offsets: NDArray[np.float64],
 ) -> tuple[LagFit, tuple]:
     """Peak choice, fit and verdict for one map; also returns its local maxima.
 
@@ -508,7 +512,7 @@ def _analyse_lag(
     known = variance is not None and variance > 0
     min_value = min_fraction * variance if known else -np.inf
     code, fitted, rows, cols, vals, rivals, fy, fx, params, err = _lag_analysis(
-        image, margin, min_distance, half, min_value, multi_ratio
+        image, offsets, margin, min_distance, half, min_value, multi_ratio
     )
     dt = lag / frame_rate_hz
     centre = (image.shape[0] - 1) // 2
@@ -640,6 +644,7 @@ def fit_wind(
     fit_half_width: int = 2,
     min_peak_fraction: float = 0.1,
     multi_layer_ratio: float = 0.5,
+    separation_offsets: ArrayLike | None = None,
 ) -> WindEstimate:
     """Wind velocity from covariance maps (Perera et al. 2021, sec. 4).
 
@@ -677,6 +682,11 @@ def fit_wind(
     multi_layer_ratio : float
         A second moving peak this strong relative to the first, confirmed at
         another offset, flags "multiple strong layers".
+    separation_offsets : array_like, shape (2, 2N - 1, 2N - 1), optional
+        True minus grid separation (dx, dy) of each map pixel, subapertures
+        (:func:`prex_ctrl.covariance_map.separation_offsets`): the peak is then
+        located in true separations, which removes the bias of partly lit
+        subapertures.  Default: the grid.
 
     Returns
     -------
@@ -693,6 +703,14 @@ def fit_wind(
     if not (pitch_m > 0 and math.isfinite(pitch_m)):
         raise ValueError(f"pitch_m: expected a positive number, got {pitch_m!r}")
     centre = (images.shape[1] - 1) // 2
+    if separation_offsets is None:
+        offsets = np.zeros((2,) + images.shape[1:])
+    else:
+        offsets = np.ascontiguousarray(separation_offsets, dtype=np.float64)
+        if offsets.shape != (2,) + images.shape[1:] or not np.all(np.isfinite(offsets)):
+            raise ValueError(
+                f"separation_offsets: expected finite values of shape {(2,) + images.shape[1:]}, got {offsets.shape}"
+            )
     if counts is not None:
         pairs = np.asarray(counts, dtype=np.float64)
         if pairs.shape != images.shape:
@@ -713,7 +731,7 @@ def fit_wind(
             continue
         fit, maxima[int(lag)] = _analyse_lag(
             image, int(lag), frame_rate_hz, pitch_m, variance, int(edge_margin_subaps),
-            float(min_peak_distance_subaps), int(fit_half_width), min_peak_fraction, multi_layer_ratio,
+            float(min_peak_distance_subaps), int(fit_half_width), min_peak_fraction, multi_layer_ratio, offsets,
         )
         fits.append(fit)
     var_out = math.nan if variance is None else float(variance)
@@ -740,7 +758,7 @@ def fit_wind(
     layers = [{"speed_m_s": speed, "direction_deg": direction, "strength": best.strength}]
     image = images[[f.lag_frames for f in fits].index(best.lag_frames)]
     for dx, dy, strength in best.secondary:
-        ok, fy, fx, _, _ = _fit_peak(image, int(dy) + centre, int(dx) + centre, fit_half_width, 100)
+        ok, fy, fx, _, _ = _fit_peak(image, offsets, int(dy) + centre, int(dx) + centre, fit_half_width, 100)
         if ok:  # sub-subaperture position of the other layer too
             dy, dx = fy - centre, fx - centre
         ux, uy = dx * pitch_m / best.dt_s, dy * pitch_m / best.dt_s
@@ -775,6 +793,7 @@ def estimate_wind(
     min_peak_fraction: float = 0.1,
     multi_layer_ratio: float = 0.5,
     analysis_mask: ArrayLike | None = None,
+    position_offsets: ArrayLike | None = None,
 ) -> WindEstimate:
     """Wind of the dominant layer from a block of POL slopes (Perera et al. 2021, sec. 4).
 
@@ -812,7 +831,15 @@ def estimate_wind(
     analysis_mask : array_like of bool, shape (N, N), optional
         Subset of ``subap_mask`` to form the maps from, e.g. the fully
         illuminated subapertures (:func:`prex_ctrl.subaperture_geometry.fully_illuminated_mask`):
-        partly lit ones bias the speed by ~+1.5 % (see that module).
+        partly lit ones bias the speed by ~+1.5 % (see that module) unless
+        ``position_offsets`` are given.
+    position_offsets : array_like, shape (2, N, N), optional
+        Effective position of each subaperture minus its grid position,
+        (dx, dy) in subapertures: the lit-part centroids of
+        :func:`prex_ctrl.subaperture_geometry.illuminated_centroids`.  The
+        peak is then located in true separations
+        (:func:`prex_ctrl.covariance_map.separation_offsets`), which removes
+        the partial-illumination bias, so all valid subapertures can be used.
 
     Returns
     -------
@@ -839,6 +866,7 @@ def estimate_wind(
             raise ValueError("analysis_mask: expected a subset of subap_mask with its shape")
         pol_slopes = np.where(analysis_mask, pol_slopes, np.nan)
         subap_mask = analysis_mask
+    offsets = None if position_offsets is None else separation_offsets(subap_mask, position_offsets)
     def estimate(lags):
         maps, counts, variance = batch_maps(pol_slopes, subap_mask, lags, binning, "auto", dtype)
         return fit_wind(
@@ -846,6 +874,7 @@ def estimate_wind(
             min_pair_fraction=min_pair_fraction, min_peak_distance_subaps=min_peak_distance_subaps,
             edge_margin_subaps=edge_margin_subaps, fit_half_width=fit_half_width,
             min_peak_fraction=min_peak_fraction, multi_layer_ratio=multi_layer_ratio,
+            separation_offsets=offsets,
         )
 
     result = estimate(lags_frames)
@@ -862,4 +891,43 @@ def estimate_wind(
             slow = estimate(slow_lags)
             if slow.quality in _USABLE:
                 result = slow
+    elif default_offsets and result.quality in _USABLE:
+        result = _refine_slow(result, estimate, np.shape(pol_slopes)[0], binning, max(lags_frames))
+    return result
+
+
+#: A layer whose peak moves less than this at the longest default offset is looked at again
+#: at offsets that move it further, subapertures (:func:`_refine_slow`).
+SLOW_REFINE_BELOW_SUBAPS = 2.0
+#: Displacements the second look aims its offsets at, subapertures.
+SLOW_REFINE_TARGET_SUBAPS = (1.0, 2.5)
+
+
+def _refine_slow(result: WindEstimate, estimate, n_frames: int, binning: int, longest_lag: int) -> WindEstimate:
+    """A second look at a slow layer, at offsets that move its peak 1-2.5 subapertures.
+
+    The default offsets stop at the paper's dt = 0.25 s, where a 5 m/s layer
+    has moved only ~1.4 subapertures of CIAO's 0.9 m, so that only one or two
+    offsets clear the 1-subaperture "too central" bar and the velocity rests
+    on a short displacement.  On the plant's 5 m/s runs, offsets reaching
+    ~2.5 subapertures cut the speed scatter from 2.0 % to 1.3 % rms (15 runs of
+    2 s).  The new offsets stay within a quarter of the data, so that >= 3/4
+    of the frames pair, and the peak's strength is checked again as usual
+    (a decorrelating layer fades below ``min_peak_fraction``); the second
+    estimate replaces the first when it is "ok", or usable with the same verdict.  Costs a second set of maps
+    (~+0.5 ms for CIAO), for slow layers only.
+    """
+    speed_subaps_per_frame = math.hypot(result.vx_m_s, result.vy_m_s) / result.pitch_m / result.frame_rate_hz
+    if not speed_subaps_per_frame > 0 or speed_subaps_per_frame * longest_lag >= SLOW_REFINE_BELOW_SUBAPS:
+        return result
+    cap = (n_frames // 4 // binning) * binning
+    low, high = (d / speed_subaps_per_frame for d in SLOW_REFINE_TARGET_SUBAPS)
+    lags = np.unique(np.round(np.geomspace(low, high, 4) / binning).astype(np.int64) * binning)
+    lags = lags[(lags >= binning) & (lags <= cap)]
+    if lags.size < 2 or lags.max() <= longest_lag:
+        return result
+    second = estimate(lags)
+    # Longer offsets may confirm a statistical bump as a second layer: "ok" is not given up for that.
+    if second.quality == QUALITY_OK or (second.quality in _USABLE and second.quality == result.quality):
+        return second
     return result

@@ -20,8 +20,10 @@ from prex_ctrl.covariance_map import (
     StreamingCovariance,
     covariance_maps,
     map_separations,
+    separation_offsets,
     zero_lag_variance,
 )
+from prex_ctrl.subaperture_geometry import illuminated_centroids
 from prex_ctrl.pol_slopes import (
     ARCSEC_RAD,
     PolSlopeReconstructor,
@@ -550,3 +552,83 @@ def test_tip_tilt_is_the_nan_aware_pupil_mean():
     np.testing.assert_allclose(tip_tilt(pol[0], MASK), tt[0])
     with pytest.raises(ValueError, match=r"pol_slopes: expected shape"):
         tip_tilt(pol[:, :, :8], MASK)
+
+
+# --------------------------------------------------------------------------- streaming DFT, lit centroids
+
+
+@pytest.mark.parametrize("n", [2, 5, 9, 16])
+def test_direct_dft_of_the_streaming_update_equals_scipy_rfftn(n):
+    from prex_ctrl.covariance_map import _geometry, _grid_dft
+
+    rng = np.random.default_rng(n)
+    mask = pupil_mask(n, 0.0) if n > 2 else np.ones((2, 2), bool)
+    geom = _geometry(mask)
+    assert geom.dft
+    values = rng.standard_normal((2, geom.v))
+    out = np.zeros((2, geom.p, geom.pr), complex)
+    _grid_dft(values, geom.iy, geom.ix, geom.col_tab, geom.row_tab, np.zeros((n, 4 * geom.pr)),
+              np.zeros((2, 4 * geom.pr)), out)
+    expected = sfft.rfftn(geom.grid(values), axes=(-2, -1))
+    assert np.max(np.abs(out - expected)) <= 1e-13 * np.max(np.abs(expected))
+
+
+def test_lit_centroids_of_an_annulus():
+    diameter, obstruction, n = 8.2, 1.116, 9
+    mask = np.ones((n, n), bool)
+    offsets, fraction = illuminated_centroids(mask, diameter, obstruction, supersampling=128)
+    pitch = diameter / n
+    # Lit area = the annulus (to the sampling's resolution).
+    assert fraction.sum() * pitch**2 == pytest.approx(math.pi / 4 * (diameter**2 - obstruction**2), rel=2e-4)
+    # Fully lit squares keep their centre; partly lit ones shift towards the lit side,
+    # mirror-symmetrically.
+    full = fraction == 1.0
+    assert full.sum() > 30 and np.all(offsets[:, full] == 0)
+    assert offsets[1, 0, 2] > 0.1 and offsets[0, 2, 0] > 0.1  # outer rim: inwards
+    assert offsets[1, n // 2 - 1, n // 2] < 0  # next to the obstruction: outwards
+    np.testing.assert_allclose(offsets[0], -offsets[0][:, ::-1], atol=1e-12)
+    np.testing.assert_allclose(offsets[1], -offsets[1][::-1, :], atol=1e-12)
+    np.testing.assert_allclose(offsets[0], offsets[1].T, atol=1e-12)
+    with pytest.raises(ValueError, match="obstruction"):
+        illuminated_centroids(mask, 8.2, 9.0)
+
+
+def test_separation_offsets_average_the_pairs():
+    mask = pupil_mask()
+    n = mask.shape[0]
+    assert np.all(separation_offsets(mask, np.zeros((2, n, n))) == 0)
+    # A common shift of every subaperture cancels in every separation.
+    np.testing.assert_allclose(separation_offsets(mask, np.full((2, n, n), 0.3)), 0.0, atol=1e-15)
+    # One subaperture moved by +a in x: pairs starting at it see -a, pairs ending at it +a,
+    # each bin divided by its pair count.
+    offsets = np.zeros((2, n, n))
+    i0, j0, a = 4, 1, 0.2
+    offsets[0, i0, j0] = a
+    expected = np.zeros((2 * n - 1, 2 * n - 1))
+    counts = np.zeros_like(expected)
+    for (ip, jp) in zip(*np.nonzero(mask)):
+        for (iq, jq) in zip(*np.nonzero(mask)):
+            b = (iq - ip + n - 1, jq - jp + n - 1)
+            counts[b] += 1
+            expected[b] += offsets[0, iq, jq] - offsets[0, ip, jp]
+    expected = np.where(counts > 0, expected / np.maximum(counts, 1), 0)
+    out = separation_offsets(mask, offsets)
+    np.testing.assert_allclose(out[0], expected, atol=1e-15)
+    assert np.all(out[1] == 0)
+    with pytest.raises(ValueError, match="position_offsets"):
+        separation_offsets(mask, np.zeros((2, n - 1, n - 1)))
+
+
+def test_fit_wind_locates_the_peak_in_true_separations(flow_10ms_45):
+    lags = default_lags(RATE, PITCH, 1000)
+    maps, counts = covariance_maps(flow_10ms_45, pupil_mask(), lags, return_counts=True)
+    plain = fit_wind(maps, lags, RATE, PITCH, counts=counts)
+    shift = np.zeros((2,) + maps.shape[1:])
+    shift[0] += 0.1  # every pixel 0.1 subaperture further along +x
+    moved = fit_wind(maps, lags, RATE, PITCH, counts=counts, separation_offsets=shift)
+    for a, b in zip(plain.lags, moved.lags):
+        if a.quality == QUALITY_OK:
+            assert b.displacement_subaps[0] == pytest.approx(a.displacement_subaps[0] + 0.1, abs=1e-6)
+            assert b.displacement_subaps[1] == pytest.approx(a.displacement_subaps[1], abs=1e-6)
+    with pytest.raises(ValueError, match="separation_offsets"):
+        fit_wind(maps, lags, RATE, PITCH, separation_offsets=shift[:, :-1])

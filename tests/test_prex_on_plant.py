@@ -14,7 +14,7 @@ from prex_ctrl.config import load_config
 from prex_ctrl.piston_prediction import piston_increments
 from prex_ctrl.pol_slopes import pol_slopes_batch, tip_tilt
 from prex_ctrl.spectra import band_mean, psd
-from prex_ctrl.subaperture_geometry import fully_illuminated_mask
+from prex_ctrl.subaperture_geometry import fully_illuminated_mask, illuminated_centroids
 from prex_ctrl.wind_fit import QUALITY_OK, QUALITY_TOO_CENTRAL, estimate_wind
 
 FRAME_RATE = 500.0
@@ -38,6 +38,13 @@ def open_loop_slopes(speed, direction, seconds, seed):
 def wind_of(slopes, plant):
     analysis = fully_illuminated_mask(plant.subap_mask, 8.2, 1.116)
     return estimate_wind(slopes, plant.subap_mask, FRAME_RATE, plant.pupil.pitch_m, analysis_mask=analysis)
+
+
+def wind_at_centroids(slopes, plant):
+    """All valid subapertures, each at the centroid of its lit part (no partial-illumination bias)."""
+    pupil = plant.pupil
+    offsets, _ = illuminated_centroids(plant.subap_mask, pupil.diameter_m, pupil.obstruction_m)
+    return estimate_wind(slopes, plant.subap_mask, FRAME_RATE, pupil.pitch_m, position_offsets=offsets)
 
 
 def telemetry_pol(plant, seconds):
@@ -71,6 +78,30 @@ def test_mean_speed_bias_over_20_seeds_of_10_s_is_below_0p1_m_s():
     speeds = [wind_of(*open_loop_slopes(10.0, 45.0, 10.0, seed)).speed_m_s for seed in range(20)]
     assert np.isfinite(speeds).all()
     assert abs(np.mean(speeds) - 10.0) < 0.1, np.mean(speeds)
+
+
+def test_figure_1_case_at_lit_centroids_through_the_telemetry():
+    plant = HILPlant(single_layer(10.0, 45.0, 2.0))
+    pol, _ = telemetry_pol(plant, 2.0)
+    wind = wind_at_centroids(pol[0], plant)
+    assert wind.quality == QUALITY_OK
+    assert wind.speed_m_s == pytest.approx(10.0, rel=0.02)
+    assert abs(wind.direction_deg - 45.0) < 1.0
+
+
+def test_mean_speed_bias_at_lit_centroids_over_20_seeds_of_10_s_is_below_0p1_m_s():
+    speeds = [wind_at_centroids(*open_loop_slopes(10.0, 45.0, 10.0, seed)).speed_m_s for seed in range(20)]
+    assert np.isfinite(speeds).all()
+    assert abs(np.mean(speeds) - 10.0) < 0.1, np.mean(speeds)
+
+
+def test_wind_at_lit_centroids_from_2_s_with_8_photons_per_subaperture():
+    plant = HILPlant(single_layer(10.0, 45.0, 2.0, **{"wfs.photons_per_subaperture": 8.0}))
+    pol, _ = telemetry_pol(plant, 2.0)
+    for telescope_pol in pol:
+        wind = wind_at_centroids(telescope_pol, plant)
+        assert wind.quality == QUALITY_OK
+        assert wind.speed_m_s == pytest.approx(10.0, rel=0.05)
 
 
 def test_3_m_s_from_5_s():
