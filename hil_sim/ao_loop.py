@@ -14,6 +14,7 @@ allows one to rebuild.
 from __future__ import annotations
 
 from collections import deque
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
@@ -22,17 +23,28 @@ import scipy.sparse.linalg as spla
 from hil_sim.deformable_mirror import Corrector
 from hil_sim.shack_hartmann import ShackHartmann
 
+# Pokes per batch through an image-based WFS (bounds the stack of images in memory).
+_POKE_BATCH = 32
+# Relative level below which an image-based IM entry is rounding noise (kept sparse, like G M).
+_IM_FLOOR = 1e-9
+
+if TYPE_CHECKING:
+    from hil_sim.shack_hartmann_diffractive import DiffractiveShackHartmann
+
 
 def interaction_matrix_by_poking(
-    wfs: ShackHartmann, corrector: Corrector, poke_amplitudes: np.ndarray | None = None
+    wfs: ShackHartmann | DiffractiveShackHartmann,
+    corrector: Corrector,
+    poke_amplitudes: np.ndarray | None = None
 ) -> sp.csc_matrix:
     """Measure the interaction matrix by push-pull poking every command.
 
     Parameters
     ----------
-    wfs : ShackHartmann
-        The sensor; its noiseless slope operator is used (a calibration
-        with a bright source and many averaged pokes).
+    wfs : ShackHartmann or DiffractiveShackHartmann
+        The sensor, noiseless (a calibration with a bright source and many
+        averaged pokes): the geometric one's slope operator, or an image-based
+        one's ``noiseless_slopes`` on the poked wavefronts.
     corrector : Corrector
         The mirrors.
     poke_amplitudes : ndarray, shape (A,), optional
@@ -47,10 +59,20 @@ def interaction_matrix_by_poking(
     if poke_amplitudes is None:
         poke_amplitudes = np.full(corrector.n_commands, 1e-7)
     pokes = corrector.influence @ sp.diags(poke_amplitudes)
-    # Every column is one poke; the WFS is linear, so push and pull in one product each.
-    push = wfs.slope_operator @ pokes
-    pull = wfs.slope_operator @ (-pokes)
-    return ((push - pull) @ sp.diags(0.5 / poke_amplitudes)).tocsc()
+    if isinstance(wfs, ShackHartmann):
+        # Every column is one poke; the WFS is linear, so push and pull in one product each.
+        push = wfs.slope_operator @ pokes
+        pull = wfs.slope_operator @ (-pokes)
+        return ((push - pull) @ sp.diags(0.5 / poke_amplitudes)).tocsc()
+    # An image-based WFS is calibrated through its own noiseless image path, as a
+    # real one is (its optical gain at the calibration source's spot goes into IM).
+    pokes = pokes.tocsc()
+    columns = []
+    for start in range(0, corrector.n_commands, _POKE_BATCH):
+        block = pokes[:, start : start + _POKE_BATCH].toarray().T
+        columns.append(wfs.noiseless_slopes(block) - wfs.noiseless_slopes(-block))
+    im = np.concatenate(columns).T * (0.5 / poke_amplitudes)
+    return sp.csc_matrix(np.where(np.abs(im) > _IM_FLOOR * np.abs(im).max(), im, 0.0))
 
 
 class Reconstructor:

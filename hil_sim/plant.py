@@ -30,8 +30,8 @@ from hil_sim.delay_line import DelayLine
 from hil_sim.fringe_tracker import FringeMeasurement, FringeTracker
 from hil_sim.interferometer import ArrayGeometry
 from hil_sim.pupil import Pupil
-from hil_sim.shack_hartmann import ARCSEC, ShackHartmann, centroid_noise_rms_rad
-from hil_sim.telescope import AOFrame, AOTelescope
+from hil_sim.shack_hartmann import ARCSEC, centroid_noise_rms_rad
+from hil_sim.telescope import AOFrame, AOTelescope, wavefront_sensor_from_config
 from hil_sim.vibrations import InstrumentVibrations, VibrationLine
 from prex_ctrl.config import Config
 
@@ -121,7 +121,7 @@ class HILPlant:
             seeing_fwhm_arcsec(config.atmosphere.r0_m, wfs_cfg.wavelength_m),
             wfs_cfg.pixel_scale_arcsec, field_pixels, wfs_cfg.read_noise_electrons,
         )
-        wfs = ShackHartmann(self.pupil, self.slope_noise_rms_rad)
+        wfs = wavefront_sensor_from_config(self.pupil, wfs_cfg, self.slope_noise_rms_rad)
         dm = config.dm
         corrector = Corrector(
             self.pupil, dm.layout, dm.coupling, dm.tip_tilt_mirror,

@@ -9,6 +9,7 @@ averaged piston of the *incoming* turbulence.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -16,6 +17,50 @@ from hil_sim.ao_loop import IntegratorLoop, Reconstructor, interaction_matrix_by
 from hil_sim.deformable_mirror import Corrector
 from hil_sim.pupil import Pupil
 from hil_sim.shack_hartmann import ShackHartmann
+
+if TYPE_CHECKING:
+    from hil_sim.shack_hartmann_diffractive import DiffractiveShackHartmann
+    from prex_ctrl.config import WavefrontSensorConfig
+
+
+def wavefront_sensor_from_config(
+    pupil: Pupil, wfs_config: WavefrontSensorConfig, noise_rms_rad: float = 0.0
+) -> ShackHartmann | DiffractiveShackHartmann:
+    """The Shack-Hartmann model named by ``wfs.model``.
+
+    Parameters
+    ----------
+    pupil : Pupil
+        Pupil and subaperture grid.
+    wfs_config : WavefrontSensorConfig
+        The ``[wfs]`` table.
+    noise_rms_rad : float
+        Slope noise per axis of the geometric model, m/m rms (Rousset's
+        formula, computed by the plant); the diffractive model draws its own
+        photon and read noise from ``photons_per_subaperture`` and
+        ``read_noise_electrons`` instead.
+
+    Returns
+    -------
+    ShackHartmann or DiffractiveShackHartmann
+        ``"geometric"``: the linear mean-gradient sensor; ``"diffractive"``:
+        spot images on a pixelated detector, centroided.
+    """
+    if wfs_config.model == "geometric":
+        return ShackHartmann(pupil, noise_rms_rad)
+    if wfs_config.model == "diffractive":
+        # Imported on demand: only diffractive runs pay for its set-up.
+        from hil_sim.shack_hartmann_diffractive import DiffractiveShackHartmann
+
+        return DiffractiveShackHartmann(
+            pupil,
+            wfs_config.wavelength_m,
+            wfs_config.pixel_scale_arcsec,
+            round(wfs_config.field_of_view_arcsec / wfs_config.pixel_scale_arcsec),
+            wfs_config.photons_per_subaperture,
+            wfs_config.read_noise_electrons,
+        )
+    raise ValueError(f"wfs.model: expected 'geometric' or 'diffractive', got {wfs_config.model!r}")
 
 
 @dataclass(frozen=True)
@@ -57,8 +102,8 @@ class AOTelescope:
         Station (x, y) in the array frame, m.
     pupil : Pupil
         Pupil and subaperture grid.
-    wfs : ShackHartmann
-        The wavefront sensor.
+    wfs : ShackHartmann or DiffractiveShackHartmann
+        The wavefront sensor (see :func:`wavefront_sensor_from_config`).
     corrector : Corrector
         Tip-tilt mirror and DM.
     gain, delay_frames, leak, regularisation : float, int, float, float
@@ -75,7 +120,7 @@ class AOTelescope:
         name: str,
         position_m: tuple[float, float],
         pupil: Pupil,
-        wfs: ShackHartmann,
+        wfs: ShackHartmann | DiffractiveShackHartmann,
         corrector: Corrector,
         gain: float,
         delay_frames: int,
