@@ -126,3 +126,32 @@ def illuminated_centroids(
         dy = np.where(area > 0, (lit * local[None, None, :, None]).sum(axis=(2, 3)) / area, 0.0)
     offsets = np.where(mask, np.stack([dx, dy]), 0.0)
     return offsets, fraction
+
+
+def wind_fit_inputs(subap_mask: ArrayLike, diameter_m: float | None, obstruction_m: float | None,
+                    *, on_grid: bool = False) -> dict:
+    """Keyword arguments of :func:`prex_ctrl.wind_fit.estimate_wind` for a pupil.
+
+    Every valid subaperture is used, located at the centroid of its lit part
+    (:func:`illuminated_centroids`), which removes the speed bias of the partly lit edge
+    subapertures (+1.3 % for CIAO's 68 on the grid) without discarding their data.
+
+    Parameters
+    ----------
+    subap_mask : array_like of bool, shape (N, N)
+        Valid subapertures.
+    diameter_m, obstruction_m : float or None
+        Pupil outer diameter and central obstruction, m; None when unknown (then the
+        subapertures stay on the grid).
+    on_grid : bool
+        Keep the subapertures at their grid positions (the paper's method).
+
+    Returns
+    -------
+    dict
+        ``{"position_offsets": (2, N, N) array}``, or ``{}`` on the grid.
+    """
+    if on_grid or diameter_m is None:
+        return {}
+    offsets, _ = illuminated_centroids(subap_mask, diameter_m, 0.0 if obstruction_m is None else obstruction_m)
+    return {"position_offsets": offsets}

@@ -36,7 +36,7 @@ from prex_ctrl.config import Config
 from prex_ctrl.loop_tuning import TuningResult, tune, woofer_loop
 from prex_ctrl.prex_pipeline import PrexPipeline
 from prex_ctrl.spectra import band_mean, coherence
-from prex_ctrl.subaperture_geometry import fully_illuminated_mask
+from prex_ctrl.subaperture_geometry import wind_fit_inputs
 from prex_ctrl.two_stage_controller import MODES, TwoStageController
 from prex_ctrl.woofer import BaselineToDelayLines
 
@@ -173,12 +173,13 @@ def chain_latency_s(config: Config) -> float:
 
 
 def make_pipeline(plant: HILPlant, **options) -> PrexPipeline:
-    """The streaming P-REx for the plant's telescopes (fully lit subapertures for the wind)."""
+    """The streaming P-REx for the plant's telescopes (subapertures at their lit-area centroids)."""
     cfg = plant.config
-    analysis = fully_illuminated_mask(plant.subap_mask, cfg.telescope.diameter_m, cfg.telescope.central_obstruction_m)
+    options["wind_options"] = {**wind_fit_inputs(plant.subap_mask, cfg.telescope.diameter_m,
+                                                 cfg.telescope.central_obstruction_m),
+                               **options.get("wind_options", {})}
     return PrexPipeline(len(plant.telescopes), plant.interaction_matrix, plant.subap_mask,
-                        cfg.ao.loop_delay_frames, cfg.ao.frame_rate_hz, plant.pupil.pitch_m,
-                        analysis_mask=analysis, **options)
+                        cfg.ao.loop_delay_frames, cfg.ao.frame_rate_hz, plant.pupil.pitch_m, **options)
 
 
 def make_controller(config: Config, mode: str, woofer_gain: float, crossover_hz: float,

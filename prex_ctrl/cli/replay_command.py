@@ -193,7 +193,7 @@ def replay(
     ReplayResult
     """
     from prex_ctrl.prex_pipeline import PrexPipeline  # filterpy and scipy.stats: ~1 s, only when replaying
-    from prex_ctrl.subaperture_geometry import fully_illuminated_mask
+    from prex_ctrl.subaperture_geometry import wind_fit_inputs
 
     if len(records) != len(files) or not records:
         raise ValueError("replay: expected one file name per record, at least one")
@@ -203,10 +203,10 @@ def replay(
     pipelines, inputs = [], []
     for rec in records:
         res, cmd, im, delay = _pipeline_inputs(rec)
-        diameter = rec.telescope_diameter_m
-        analysis = fully_illuminated_mask(rec.subap_mask, diameter, rec.central_obstruction_m if diameter else None)
-        pipelines.append(PrexPipeline(1, im, rec.subap_mask, delay, rate, rec.subap_pitch_m,
-                                      analysis_mask=analysis, **(pipeline_options or {})))
+        options = dict(pipeline_options or {})
+        options["wind_options"] = {**wind_fit_inputs(rec.subap_mask, rec.telescope_diameter_m,
+                                                     rec.central_obstruction_m), **options.get("wind_options", {})}
+        pipelines.append(PrexPipeline(1, im, rec.subap_mask, delay, rate, rec.subap_pitch_m, **options))
         inputs.append((res, cmd))
     window = pipelines[0].window_frames
     if n_frames <= window:

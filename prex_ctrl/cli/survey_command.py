@@ -49,8 +49,8 @@ class SurveyOptions:
     ----------
     start_s, duration_s : float, float or None
         The analysed block, s from the start (None: to the end).
-    all_subapertures : bool
-        Use the partly illuminated edge subapertures too.
+    on_grid : bool
+        Locate the subapertures at their grid positions, not at their lit-area centroids.
     sky_rotation_deg : float
         WFS +x to North-through-East, deg, for the direction comparison with the site monitor.
     aot_out : str or None
@@ -59,7 +59,7 @@ class SurveyOptions:
 
     start_s: float = 0.0
     duration_s: float | None = None
-    all_subapertures: bool = False
+    on_grid: bool = False
     sky_rotation_deg: float = 0.0
     aot_out: str | None = None
 
@@ -114,8 +114,9 @@ def register(commands: argparse._SubParsersAction) -> None:
                         help="start of the analysed data, s (default 0)")
     parser.add_argument("--duration-s", type=float, default=None,
                         help="length of the analysed data, s (default: to the end)")
-    parser.add_argument("--all-subapertures", action="store_true",
-                        help="use the partly illuminated edge subapertures too")
+    parser.add_argument("--on-grid", action="store_true",
+                        help="locate the subapertures at their grid positions (the paper's method), not at "
+                             "the centroids of their lit parts (~+1.3 %% speed bias for CIAO)")
     parser.add_argument("--sky-rotation-deg", type=float, default=0.0,
                         help="WFS +x axis to North through East, deg, for the site comparison (default 0)")
     parser.add_argument("--write-aot", metavar="OUTDIR",
@@ -187,7 +188,7 @@ def survey_source(path: str, options: SurveyOptions = SurveyOptions()) -> dict[s
 
     from drivers.telemetry_reader import read_telemetry_source
     from prex_ctrl.layer_detection import classify_wind, detect_layers
-    from prex_ctrl.subaperture_geometry import fully_illuminated_mask
+    from prex_ctrl.subaperture_geometry import wind_fit_inputs
     from prex_ctrl.wind_fit import estimate_wind
 
     row: dict[str, Any] = {key: None for key in COLUMNS}
@@ -208,12 +209,10 @@ def survey_source(path: str, options: SurveyOptions = SurveyOptions()) -> dict[s
         last = pol.shape[0] if options.duration_s is None else \
             first + int(round(options.duration_s * record.frame_rate_hz))
         block = pol[first:last]
-        analysis = record.subap_mask
-        if not options.all_subapertures and record.telescope_diameter_m:
-            analysis = fully_illuminated_mask(record.subap_mask, record.telescope_diameter_m,
-                                              record.central_obstruction_m)
+        geometry = wind_fit_inputs(record.subap_mask, record.telescope_diameter_m or None,
+                                   record.central_obstruction_m, on_grid=options.on_grid)
         estimate = estimate_wind(block, record.subap_mask, record.frame_rate_hz,
-                                 record.subap_pitch_m, analysis_mask=analysis)
+                                 record.subap_pitch_m, **geometry)
         report = detect_layers(block, record.subap_mask, record.frame_rate_hz, record.subap_pitch_m)
         estimate = classify_wind(estimate, report)
     except (ValueError, OSError) as exc:
@@ -430,7 +429,7 @@ def run(args: argparse.Namespace) -> int:
     from drivers.telemetry_reader import find_telemetry_sources
 
     options = SurveyOptions(start_s=args.start_s, duration_s=args.duration_s,
-                            all_subapertures=args.all_subapertures,
+                            on_grid=args.on_grid,
                             sky_rotation_deg=args.sky_rotation_deg, aot_out=args.write_aot)
     if args.jobs is not None and args.jobs < 1:
         raise ValueError(f"--jobs: expected at least 1, got {args.jobs}")

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from prex_ctrl.pol_slopes import pol_slopes_batch
-from prex_ctrl.subaperture_geometry import fully_illuminated_mask
+from prex_ctrl.subaperture_geometry import wind_fit_inputs
 from prex_ctrl.wind_fit import WindEstimate, estimate_wind
 
 
@@ -35,8 +35,9 @@ def register(commands: argparse._SubParsersAction) -> None:
         help="length of the analysed data, s (default: to the end)",
     )
     parser.add_argument(
-        "--all-subapertures", action="store_true",
-        help="use the partly illuminated edge subapertures too (more data, ~+1.5 %% speed bias)",
+        "--on-grid", action="store_true",
+        help="locate the subapertures at their grid positions (the paper's method), not at the centroids "
+             "of their lit parts: CIAO's partly lit edge subapertures then bias the speed by ~+1.3 %%",
     )
     parser.set_defaults(run=run)
 
@@ -96,15 +97,10 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= first < pol.shape[0]:
         raise ValueError(f"--start-s {args.start_s}: outside the {pol.shape[0] / record.frame_rate_hz:.3g} s recorded")
     last = pol.shape[0] if args.duration_s is None else first + int(round(args.duration_s * record.frame_rate_hz))
-    analysis = record.subap_mask
-    if not args.all_subapertures:
-        diameter = record.telescope_diameter_m
-        analysis = fully_illuminated_mask(
-            record.subap_mask, diameter, record.central_obstruction_m if diameter else None
-        )
+    geometry = wind_fit_inputs(record.subap_mask, record.telescope_diameter_m, record.central_obstruction_m,
+                               on_grid=args.on_grid)
     estimate = estimate_wind(
-        pol[first:last], record.subap_mask, record.frame_rate_hz, record.subap_pitch_m,
-        analysis_mask=analysis,
+        pol[first:last], record.subap_mask, record.frame_rate_hz, record.subap_pitch_m, **geometry,
     )
     print(wind_json(estimate, args.file) if args.json else format_table(estimate, args.file))
     return 0
