@@ -1,0 +1,586 @@
+"""The piston-actuator backend interface: policy in public methods, transport in hooks.
+
+Every backend (virtual twin, CAN, ZeroMQ) commands a set of delay lines with one integer
+setpoint in nm per line and command period, and reads back their status. The policy lives
+here, once: validation of the setpoints, the last guard on stroke and slew, sequence
+counters, retries of a failing transport and the safe state, heartbeats, the status ledger
+and the "line silent" watchdog. A subclass only moves bytes, through five narrow hooks
+(the pattern of python-can's ``BusABC.recv`` -> ``_recv_internal``).
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+import time
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from drivers.actuator_can_frames import Command, ControllerState, DelayLineFault
+from drivers.wire_error import WireError
+
+__all__ = ["ActuatorBackend", "ActuatorStatus", "ActuatorTransportError", "MessageLedger"]
+
+State = Literal["tracking", "hold", "safe"]
+#: Highest delay-line index on both links (the CAN identifier's low nibble, 0-7).
+MAX_LINE = 7
+_UINT32 = 0xFFFFFFFF
+# A received-status drain stops after this many messages per line and call, so a flood
+# cannot starve the control loop; the rest stays queued for the next call.
+_DRAIN_PER_LINE = 64
+
+
+class ActuatorTransportError(RuntimeError):
+    """The transport could not hand a frame to the link (bus error, bus off, full queue)."""
+
+
+@dataclass(frozen=True)
+class ActuatorStatus:
+    """The latest status of one delay line, as its node reported it.
+
+    Attributes
+    ----------
+    line : int
+        Delay-line index.
+    sequence_echo : int
+        Sequence of the last command the node applied: the full uint32 on ZeroMQ, its
+        low 8 bits on CAN.
+    position_m : float
+        Measured optical path (metrology readback), m (integer nm on the wire).
+    faults : DelayLineFault
+        Active fault bits.
+    timestamp_ns : int or None
+        Node time of the readback, ns since the Unix epoch; None where the link carries
+        none (CAN).
+    """
+
+    line: int
+    sequence_echo: int
+    position_m: float
+    faults: DelayLineFault
+    timestamp_ns: int | None = None
+
+
+@dataclass
+class MessageLedger:
+    """Exact accounting of received messages: ``received == used + sum(dropped)``.
+
+    The rule of the telemetry `drivers.telemetry_wire.FrameLedger`, for any link whose
+    decoding happens outside the ledger (the backends' status, the emulated nodes' commands).
+    """
+
+    received: int = 0
+    used: int = 0
+    dropped: Counter = field(default_factory=Counter)
+
+    def use(self) -> None:
+        """Count one message received and used."""
+        self.received += 1
+        self.used += 1
+
+    def drop(self, reason: str) -> None:
+        """Count one message received and dropped for ``reason``."""
+        self.received += 1
+        self.dropped[reason] += 1
+
+    def is_exact(self) -> bool:
+        """True when ``received == used + sum(dropped)``."""
+        return self.received == self.used + sum(self.dropped.values())
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready counters."""
+        return {"received": self.received, "used": self.used, "dropped": dict(self.dropped)}
+
+
+def _check_lines(lines: Sequence[int]) -> tuple[int, ...]:
+    try:
+        out = tuple(lines)
+    except TypeError:
+        raise ValueError(f"lines must be a sequence of delay-line indices, got {lines!r}") from None
+    if not out:
+        raise ValueError("lines must name at least one delay line")
+    for line in out:
+        if isinstance(line, bool) or not isinstance(line, (int, np.integer)) or not 0 <= line <= MAX_LINE:
+            raise ValueError(f"lines: each index must be an integer 0-{MAX_LINE}, got {line!r} in {lines!r}")
+    if len(set(out)) != len(out):
+        raise ValueError(f"lines must not repeat an index, got {lines!r}")
+    return tuple(int(line) for line in out)
+
+
+def _per_line(value: ArrayLike, n: int, name: str, *, positive: bool) -> NDArray[np.float64]:
+    try:
+        v = np.array(np.broadcast_to(np.asarray(value, dtype=np.float64), (n,)))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a number or an array of shape ({n},) in m, got {value!r}") from exc
+    bad = ~np.isfinite(v) | (positive & ~(v > 0.0))
+    if bad.any():
+        what = "finite and > 0" if positive else "finite"
+        raise ValueError(f"{name} must be {what} m (one value or one per line), got {value!r}")
+    return v
+
+
+def _non_negative(value: float, name: str, unit: str) -> float:
+    number = float(value)
+    if not (math.isfinite(number) and number >= 0.0):
+        raise ValueError(f"{name} must be finite and >= 0 {unit}, got {value!r}")
+    return number
+
+
+class ActuatorBackend(abc.ABC):
+    """Commands a set of delay lines and reads back their status.
+
+    Parameters
+    ----------
+    lines : sequence of int
+        Delay-line indices (0-7, distinct), in the order of the setpoint arrays.
+    stroke_m : float or array_like, shape (n_lines,)
+        Half-range around ``centre_m`` a setpoint may take, m (> 0).
+    max_step_m : float or array_like, shape (n_lines,)
+        Largest change between two consecutive setpoints of a line, m (> 0): the slew
+        rate times the command period.
+    centre_m : float or array_like, shape (n_lines,), default 0
+        Centre of the stroke, m.
+    send_retries : int, default 3
+        Further attempts after a transport failure before the safe state.
+    heartbeat_period_s : float, default 0.05
+        Heartbeat period, s (on the ``now_s`` clock of `send`); links without heartbeats
+        ignore it.
+    status_timeout_s : float, default 0.2
+        A line whose node sends no status for this long is declared silent: alarm and safe
+        state.
+
+    Attributes
+    ----------
+    lines : tuple of int
+        The delay-line indices.
+    state : {"tracking", "hold", "safe"}
+        Backend state: tracking after a successful `send`, hold after `hold`, safe after
+        `safe_state` (entered on any fault) until `reset_fault`.
+    alarms : list of str
+        Every alarm raised, oldest first.
+
+    Notes
+    -----
+    The limits here are the last guard, in integer nanometres: a transmitted setpoint
+    ``q`` always satisfies ``|q - c| <= s`` and ``|q - q_prev| <= max_step`` exactly. The
+    controller's `prex_ctrl.command_limits.CommandLimiter` normally keeps requests inside,
+    so a clip is only counted when the request exceeds a limit by more than the wire's
+    half-nanometre rounding. Before the first setpoint, the slew reference of a line is
+    its reported position if a status has arrived, else ``centre_m``.
+    """
+
+    #: Bits of the sequence that the link's status echoes (uint32 by default; CAN: 8 bits).
+    echo_mask: int = _UINT32
+
+    def __init__(
+        self,
+        lines: Sequence[int],
+        *,
+        stroke_m: ArrayLike,
+        max_step_m: ArrayLike,
+        centre_m: ArrayLike = 0.0,
+        send_retries: int = 3,
+        heartbeat_period_s: float = 0.05,
+        status_timeout_s: float = 0.2,
+    ) -> None:
+        self.lines = _check_lines(lines)
+        n = len(self.lines)
+        self._stroke = _per_line(stroke_m, n, "stroke_m", positive=True)
+        self._max_step = _per_line(max_step_m, n, "max_step_m", positive=True)
+        self._centre = _per_line(centre_m, n, "centre_m", positive=False)
+        if isinstance(send_retries, bool) or not isinstance(send_retries, (int, np.integer)) or send_retries < 0:
+            raise ValueError(f"send_retries must be an integer >= 0, got {send_retries!r}")
+        self.send_retries = int(send_retries)
+        self.heartbeat_period_s = _non_negative(heartbeat_period_s, "heartbeat_period_s", "s")
+        self.status_timeout_s = _non_negative(status_timeout_s, "status_timeout_s", "s")
+        if self.status_timeout_s == 0.0:
+            raise ValueError("status_timeout_s must be > 0 s")
+        # Integer limits: the transmitted value obeys these exactly.
+        self._lo_nm = np.ceil((self._centre - self._stroke) * 1e9).astype(np.int64)
+        self._hi_nm = np.floor((self._centre + self._stroke) * 1e9).astype(np.int64)
+        self._step_nm = np.floor(self._max_step * 1e9).astype(np.int64)
+        if np.any(self._lo_nm > self._hi_nm) or np.any(self._step_nm < 1):
+            raise ValueError("stroke_m and max_step_m must each span at least 1 nm")
+        self._index = {line: i for i, line in enumerate(self.lines)}
+        self._last_nm = np.round(self._centre * 1e9).astype(np.int64)
+        self._started = False
+        # Next sequence per line (uint32). It starts at 1 so that a node's "nothing applied
+        # yet" echo (0) never looks like an echo of this backend's first command.
+        self._sequence = np.ones(n, dtype=np.int64)
+        self._heartbeat_counter = 0
+        self._last_heartbeat_s: float | None = None
+        self._now_s: float | None = None
+        self._last_status_s = np.full(n, np.nan)
+        self._silent = np.zeros(n, dtype=bool)
+        self._latest: dict[int, ActuatorStatus] = {}
+        self.state: State = "hold"
+        self.alarms: list[str] = []
+        self.last_reason = ""
+        self.ledger = MessageLedger()
+        self._counts: Counter = Counter()
+        self._clipped_stroke = np.zeros(n, dtype=np.int64)
+        self._clipped_slew = np.zeros(n, dtype=np.int64)
+        self._closed = False
+
+    # ------------------------------------------------------------------ commands
+
+    @property
+    def n_lines(self) -> int:
+        """Number of delay lines."""
+        return len(self.lines)
+
+    @property
+    def last_sent_m(self) -> NDArray[np.float64]:
+        """Last setpoint transmitted per line (the slew reference), m."""
+        return self._last_nm * 1e-9
+
+    def send(self, setpoints_m: ArrayLike, now_s: float) -> NDArray[np.float64]:
+        """Command one tracking setpoint per line.
+
+        Parameters
+        ----------
+        setpoints_m : array_like, shape (n_lines,)
+            Requested optical path per line, m, in the order of `lines`.
+        now_s : float
+            Controller time, s (drives heartbeats and the silent-line watchdog).
+
+        Returns
+        -------
+        ndarray, shape (n_lines,)
+            What the lines were commanded, m (integer nm): the limited setpoints, or in the
+            safe state (refused) the last ones sent, which the lines hold.
+
+        Raises
+        ------
+        ValueError
+            If ``setpoints_m`` does not have shape ``(n_lines,)`` or holds NaN or infinity
+            (nothing is sent); if ``now_s`` is not finite.
+        RuntimeError
+            After `close`.
+        """
+        if self._closed:
+            raise RuntimeError(f"{type(self).__name__} is closed")
+        now_s = self._tick_clock(now_s)
+        requested = self._check_setpoints(setpoints_m)
+        self._maybe_heartbeat(now_s)
+        if self.state == "safe":
+            self._counts["refused: safe state"] += 1
+            return self.last_sent_m
+        target_nm = self._limit(requested)
+        if self._command_all(target_nm, Command.TRACK):
+            self.state = "tracking"
+            self._counts["sent"] += 1
+        return self.last_sent_m
+
+    def hold(self, reason: str) -> None:
+        """Command every line to hold its present position (command 1).
+
+        Refused (counted ``"refused: safe state"``) in the safe state, which only
+        `reset_fault` leaves. A transport failure enters the safe state.
+
+        Parameters
+        ----------
+        reason : str
+            Why, kept in `last_reason`.
+        """
+        if self.state == "safe":
+            self._counts["refused: safe state"] += 1
+            return
+        self.last_reason = str(reason)
+        if self._command_all(self._last_nm, Command.HOLD):
+            self.state = "hold"
+            self._counts["holds"] += 1
+
+    def safe_state(self, reason: str) -> None:
+        """Enter the safe state: command 2 to every line and record an alarm.
+
+        Never raises: a dead transport is counted (``"safe-state send failures"``) and
+        the state is safe regardless, so that no further setpoint leaves.
+
+        Parameters
+        ----------
+        reason : str
+            The alarm text.
+        """
+        self.state = "safe"
+        self.alarms.append(str(reason))
+        self.last_reason = str(reason)
+        self._counts["safe states"] += 1
+        self._broadcast_safe()
+
+    def reset_fault(self) -> None:
+        """Leave the safe state: command hold to every line (the nodes' fault reset).
+
+        The next `send` returns the lines to tracking. Silent-line timers restart.
+        """
+        if self.state != "safe":
+            return
+        self._silent[:] = False
+        if self._now_s is not None:
+            self._last_status_s[:] = self._now_s
+        self.state = "hold"
+        self._counts["fault resets"] += 1
+        self.hold("fault reset")
+
+    # ------------------------------------------------------------------ status
+
+    def poll_status(self, timeout_s: float = 0.0, now_s: float | None = None) -> dict[int, ActuatorStatus]:
+        """Drain the received status messages; the latest status per line.
+
+        Malformed messages are counted by reason in `ledger`. A line that sent no status
+        for `status_timeout_s` since the first setpoint raises the alarm ``"line <l>
+        silent"`` and the safe state; a status with ``F_Drive`` raises the safe state.
+
+        Parameters
+        ----------
+        timeout_s : float, default 0
+            Longest wait for the first message, s.
+        now_s : float, optional
+            Controller time, s; by default the latest time given to `send` or here.
+
+        Returns
+        -------
+        dict of int to ActuatorStatus
+            Latest status of each line that reported so far.
+        """
+        timeout_s = _non_negative(timeout_s, "timeout_s", "s")
+        if now_s is not None:
+            self._tick_clock(now_s)
+        if not self._closed:
+            wait = timeout_s
+            for _ in range(_DRAIN_PER_LINE * self.n_lines):
+                raw = self._receive_status(wait)
+                if raw is None:
+                    break
+                wait = 0.0
+                self._accept_status(raw)
+        self._check_silent()
+        return dict(self._latest)
+
+    def _accept_status(self, raw: Any) -> None:
+        try:
+            status = self._decode_status(raw)
+        except WireError as exc:
+            self.ledger.drop(exc.reason)
+            return
+        i = self._index.get(status.line)
+        if i is None:
+            self.ledger.drop("other line")
+            return
+        self.ledger.use()
+        self._latest[status.line] = status
+        if self._now_s is not None:
+            self._last_status_s[i] = self._now_s
+        if not self._started:  # slew reference before the first setpoint: where the line is
+            self._last_nm[i] = min(max(round(status.position_m * 1e9), self._lo_nm[i]), self._hi_nm[i])
+        if status.faults & DelayLineFault.DRIVE and self.state != "safe":
+            self.safe_state(f"line {status.line} drive fault")
+
+    def _check_silent(self) -> None:
+        if not self._started or self._now_s is None or self._closed:
+            return
+        quiet = self._now_s - self._last_status_s > self.status_timeout_s
+        for i in np.flatnonzero(quiet & ~self._silent):
+            self._silent[i] = True
+            self.safe_state(f"line {self.lines[i]} silent")
+        self._silent &= quiet  # a line that answers again may alarm again later
+
+    def in_sync(self) -> bool:
+        """True when every line's latest status echoes the last command sent to it.
+
+        The echo is compared on the bits the link carries (`echo_mask`). Use it to know
+        that a freshly connected link delivers (e.g. ZeroMQ's slow joiner): send holds
+        and poll until it is True.
+        """
+        if not self._started:
+            return False
+        for i, line in enumerate(self.lines):
+            status = self._latest.get(line)
+            if status is None or status.sequence_echo != (int(self._sequence[i]) - 1) & self.echo_mask:
+                return False
+        return True
+
+    # ------------------------------------------------------------------ accounting
+
+    def counters(self) -> dict[str, Any]:
+        """JSON-ready counters: commands sent, retries, failures, clips, status ledger."""
+        return {
+            "state": self.state,
+            "sent": self._counts["sent"],
+            "holds": self._counts["holds"],
+            "frames sent": self._counts["frames sent"],
+            "heartbeats": self._counts["heartbeats"],
+            "retries": self._counts["retries"],
+            "send failures": self._counts["send failures"],
+            "heartbeat failures": self._counts["heartbeat failures"],
+            "refused: safe state": self._counts["refused: safe state"],
+            "safe states": self._counts["safe states"],
+            "safe-state send failures": self._counts["safe-state send failures"],
+            "fault resets": self._counts["fault resets"],
+            "clipped stroke": {str(l): int(c) for l, c in zip(self.lines, self._clipped_stroke)},
+            "clipped slew": {str(l): int(c) for l, c in zip(self.lines, self._clipped_slew)},
+            "status": self.ledger.as_dict(),
+            "alarms": len(self.alarms),
+        }
+
+    # ------------------------------------------------------------------ lifetime
+
+    def close(self) -> None:
+        """Leave every line defined, then close the transport; idempotent.
+
+        Lines hold (command 1), or get command 2 again if the backend is in the safe
+        state; a final heartbeat says "shutdown". Transport errors are counted, not raised.
+        """
+        if self._closed:
+            return
+        try:
+            if self.state == "safe":
+                self._broadcast_safe()
+            else:
+                self.hold("close")
+            self._heartbeat_all(ControllerState.SHUTDOWN)
+        finally:
+            self._closed = True
+            self._close_transport()
+
+    @property
+    def closed(self) -> bool:
+        """True after `close`."""
+        return self._closed
+
+    def __enter__(self) -> ActuatorBackend:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ policy helpers
+
+    def _tick_clock(self, now_s: float) -> float:
+        now = float(now_s)
+        if not math.isfinite(now):
+            raise ValueError(f"now_s must be finite, got {now_s!r}")
+        self._now_s = now
+        return now
+
+    def _check_setpoints(self, setpoints_m: ArrayLike) -> NDArray[np.float64]:
+        try:
+            q = np.asarray(setpoints_m, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"setpoints_m must be an array of shape ({self.n_lines},) in m, got {setpoints_m!r}") from exc
+        if q.shape != (self.n_lines,):
+            raise ValueError(
+                f"setpoints_m must have shape ({self.n_lines},), one per line {list(self.lines)}, got {q.shape}"
+            )
+        bad = ~np.isfinite(q)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"setpoints_m[{i}] (line {self.lines[i]}) is not finite: {q[i]!r}")
+        return q
+
+    def _limit(self, requested: NDArray[np.float64]) -> NDArray[np.int64]:
+        # Count only what exceeds a limit by more than the wire's 0.5 nm rounding.
+        half_nm = 0.5e-9
+        over = np.abs(requested - self._centre) > self._stroke + half_nm
+        self._clipped_stroke += over
+        req_nm = np.round(requested * 1e9)
+        target = np.clip(req_nm, self._lo_nm, self._hi_nm).astype(np.int64)
+        prev = self._last_nm
+        target_m_within = np.clip(requested, self._centre - self._stroke, self._centre + self._stroke)
+        self._clipped_slew += np.abs(target_m_within - prev * 1e-9) > self._max_step + half_nm
+        return np.clip(target, prev - self._step_nm, prev + self._step_nm)
+
+    def _command_all(self, setpoints_nm: NDArray[np.int64], command: Command) -> bool:
+        """Transmit one command per line with retries; False (and safe state) on failure."""
+        timestamp_ns = time.time_ns()
+        for i, line in enumerate(self.lines):
+            nm = int(setpoints_nm[i])
+            sequence = int(self._sequence[i])
+            error = self._with_retries(
+                lambda: self._transmit_setpoint(line, sequence, nm, command, timestamp_ns))
+            if error is not None:
+                self._counts["send failures"] += 1
+                self.safe_state(f"line {line}: transmit failed after {self.send_retries} retries: {error}")
+                return False
+            # The number is consumed only once the frame is out: the node sees no gap.
+            self._sequence[i] = (sequence + 1) & _UINT32
+            self._last_nm[i] = nm
+            self._counts["frames sent"] += 1
+        self._started = True
+        if self._now_s is not None:
+            # Silence is measured from the first command, not from construction.
+            self._last_status_s[np.isnan(self._last_status_s)] = self._now_s
+        return True
+
+    def _with_retries(self, transmit: Any) -> ActuatorTransportError | None:
+        error: ActuatorTransportError | None = None
+        for attempt in range(self.send_retries + 1):
+            try:
+                transmit()
+                return None
+            except ActuatorTransportError as exc:
+                error = exc
+                if attempt < self.send_retries:
+                    self._counts["retries"] += 1
+        return error
+
+    def _broadcast_safe(self) -> None:
+        for i, line in enumerate(self.lines):
+            sequence = int(self._sequence[i])
+            try:
+                self._transmit_setpoint(line, sequence, int(self._last_nm[i]), Command.SAFE, time.time_ns())
+            except Exception:  # the safe state must be entered even with a dead link
+                self._counts["safe-state send failures"] += 1
+                continue
+            self._sequence[i] = (sequence + 1) & _UINT32
+            self._counts["frames sent"] += 1
+
+    def _maybe_heartbeat(self, now_s: float) -> None:
+        last = self._last_heartbeat_s
+        if last is not None and now_s - last < self.heartbeat_period_s:
+            return
+        self._last_heartbeat_s = now_s
+        state = ControllerState.RUNNING if self.state == "tracking" else ControllerState.HOLD
+        self._heartbeat_all(state)
+
+    def _heartbeat_all(self, state: ControllerState) -> None:
+        counter = self._heartbeat_counter
+        self._heartbeat_counter = (counter + 1) & 0xFF
+        failed = []
+        for line in self.lines:
+            error = self._with_retries(lambda: self._transmit_heartbeat(line, counter, state))
+            if error is not None:
+                self._counts["heartbeat failures"] += 1
+                failed.append(line)
+        self._counts["heartbeats"] += 1
+        if failed and self.state != "safe" and not self._closed:
+            self.safe_state(f"lines {failed}: heartbeat failed after {self.send_retries} retries")
+
+    # ------------------------------------------------------------------ transport hooks
+
+    @abc.abstractmethod
+    def _transmit_setpoint(
+        self, line: int, sequence: int, setpoint_nm: int, command: Command, timestamp_ns: int
+    ) -> None:
+        """Hand one command to the link; raise `ActuatorTransportError` on failure."""
+
+    @abc.abstractmethod
+    def _transmit_heartbeat(self, line: int, counter: int, state: ControllerState) -> None:
+        """Hand one heartbeat to the link (a no-op where the link has none)."""
+
+    @abc.abstractmethod
+    def _receive_status(self, timeout_s: float) -> Any | None:
+        """One raw status message, waiting at most ``timeout_s``; None if none came."""
+
+    @abc.abstractmethod
+    def _decode_status(self, raw: Any) -> ActuatorStatus:
+        """Decode a raw status message; raise `WireError` with its reason if malformed."""
+
+    @abc.abstractmethod
+    def _close_transport(self) -> None:
+        """Release the link (sockets, bus)."""
