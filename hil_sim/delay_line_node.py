@@ -133,7 +133,7 @@ class DelayLineNode:
         self.position_m: float | None = None
         self.last_setpoint_nm: int | None = None
         self.last_command: Command | None = None
-        self.counts = {"applied": 0, "ignored (safe)": 0, "stale": 0, "bad frames": 0}
+        self.counts = {"accepted": 0, "setpoints": 0, "applied": 0, "ignored (safe)": 0, "stale": 0, "bad frames": 0}
         self._target_m = self.centre_m
         self._sequence: int | None = None
         self._events = DelayLineFault.NONE
@@ -172,6 +172,9 @@ class DelayLineNode:
             if sequence != (self._sequence + 1) % self.sequence_modulus:
                 self._events |= DelayLineFault.SEQUENCE  # gap: frames were lost, apply this one
         self._sequence = sequence
+        self.counts["accepted"] += 1
+        if command == Command.TRACK:
+            self.counts["setpoints"] += 1
         self.last_command = Command(command)
         self._status_pending = True
         if command == Command.SAFE:
@@ -405,6 +408,32 @@ class DelayLineNodeGroup(abc.ABC):
                 else:
                     self.send_errors += 1
         return received
+
+    def setpoints_received(self) -> NDArray[np.int64]:
+        """Track commands accepted per line (new sequence numbers), in `lines` order.
+
+        Holds and safe commands are not counted: a lock-stepped plant waits for the
+        controller's setpoint for a frame, not for a start-up hold still in flight.
+        """
+        return np.array([self.nodes[line].counts["setpoints"] for line in self.lines], dtype=np.int64)
+
+    def lines_heard(self) -> list[int]:
+        """Lines that have accepted at least one command."""
+        return [line for line in self.lines if self.nodes[line].counts["accepted"] > 0]
+
+    def all_lines_heard(self) -> bool:
+        """Whether every line has accepted a command (the controller reaches all of them)."""
+        return len(self.lines_heard()) == len(self.lines)
+
+    def counters(self) -> dict[str, Any]:
+        """JSON-ready counters: the frame ledger, statuses sent, and per line its counts and faults."""
+        return {
+            "ledger": self.ledger.as_dict(),
+            "status_sent": self.status_sent,
+            "send_errors": self.send_errors,
+            "lines": {str(line): {**self.nodes[line].counts, "mode": self.nodes[line].mode,
+                                  "faults": int(self.nodes[line].faults)} for line in self.lines},
+        }
 
     def close(self) -> None:
         """Release the link; idempotent."""

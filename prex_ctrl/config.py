@@ -457,11 +457,19 @@ class CanBusConfig:
         Channel of that interface (e.g. ``"can0"``, a multicast group address).
     bitrate : int
         Bus bit rate, bit/s (used by hardware interfaces).
+    port : int or None
+        UDP port of the ``udp_multicast`` interface (None: python-can's default).
     """
 
     interface: str = "virtual"
     channel: str = "prex"
     bitrate: int = _bounded(10_000, 8_000_000, default=1_000_000)
+    port: int | None = _bounded(1, 65535, default=None)
+
+    @property
+    def bus_options(self) -> dict:
+        """Extra keyword arguments of ``can.Bus`` for this interface."""
+        return {} if self.port is None else {"port": self.port}
 
 
 @dataclass(frozen=True)

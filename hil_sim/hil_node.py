@@ -1,0 +1,364 @@
+"""The plant side of a HIL run over real transports: plant + emulated RTC + delay-line node.
+
+One process runs the simulated interferometer (:class:`hil_sim.plant.HILPlant`), publishes
+its AO telemetry and fringe-tracker measurements through an :class:`EmulatedRTC` (ZeroMQ,
+prex-wire 1) and lets an emulated delay-line node (ZeroMQ or python-can) turn the
+controller's setpoints into the plant's delay-line commands. The controller runs in
+another process and sees nothing but the wire.
+
+Pacing (``pacing``):
+
+- ``"lockstep"``: after each AO frame the plant waits until every delay line has received
+  the controller's answer to it (or ``answer_timeout_s`` passes, counted as ``late``), then
+  applies it at the next tick, exactly as the in-process loop does: the same seed gives the
+  same run, as fast as the two processes allow. Tests and ``prex hil``.
+- ``"realtime"``: ticks follow the wall clock (``clock_rate_hz``); the delay lines take
+  whatever setpoint has arrived by then. Latency benchmarks and demos.
+
+The run's truth (residual and true OPD per tick, true OPD per AO frame, FT measurements)
+and the link counters are returned as a :class:`PlantRun` (and written to an NPZ by
+:func:`plant_process_main` for a parent process).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import zmq
+
+from drivers.zmq_security import LinkSecurity
+from hil_sim.plant import HILPlant
+from hil_sim.recorder import TelemetryRecorder
+from hil_sim.rtc_emulator import EmulatedRTC
+from prex_ctrl.config import Config
+
+Pacing = Literal["lockstep", "realtime"]
+
+
+@dataclass
+class PlantRun:
+    """What the plant side saw of a run (truth and counters).
+
+    Attributes
+    ----------
+    tick_time_s : ndarray, shape (n_ticks,)
+        Tick times, s.
+    residual_opd_m, true_opd_m : ndarray, shape (n_ticks, n_baselines)
+        OPD left after the delay lines, and the atmospheric + vibration OPD, m.
+    frame_time_s : ndarray, shape (n_frames,)
+        AO frame times, s.
+    frame_true_opd_m : ndarray, shape (n_frames, n_baselines)
+        True OPD at the AO frames, m.
+    ft_time_s, ft_opd_m : ndarray
+        Fringe-tracker measurement times (s) and residual OPDs (m).
+    publish_ns : ndarray, shape (n_frames,)
+        Wall-clock time (``time.time_ns``) each AO frame set was published.
+    setpoint_arrival_ns : ndarray, shape (n_frames, n_lines)
+        Wall-clock time the node received the answer to each frame (0 if none), ns.
+    late_frames : int
+        Lock-step frames whose answer did not come within the timeout.
+    counters : dict
+        JSON-ready counters of the emulated RTC, the delay-line node and the fault injection.
+    wall_s : float
+        Wall time of the stepping loop, s.
+    """
+
+    tick_time_s: np.ndarray
+    residual_opd_m: np.ndarray
+    true_opd_m: np.ndarray
+    frame_time_s: np.ndarray
+    frame_true_opd_m: np.ndarray
+    ft_time_s: np.ndarray
+    ft_opd_m: np.ndarray
+    publish_ns: np.ndarray
+    setpoint_arrival_ns: np.ndarray
+    late_frames: int = 0
+    counters: dict = field(default_factory=dict)
+    wall_s: float = 0.0
+
+    def save(self, path: str | Path) -> Path:
+        """Write the run as an NPZ (counters as a JSON string)."""
+        path = Path(path)
+        arrays = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                  if isinstance(getattr(self, f.name), np.ndarray)}
+        np.savez(path, **arrays, late_frames=self.late_frames, wall_s=self.wall_s,
+                 counters=json.dumps(self.counters, default=_json_default))
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> PlantRun:
+        """Read a run written by :meth:`save`."""
+        with np.load(path, allow_pickle=False) as data:
+            values: dict[str, Any] = {k: data[k] for k in data.files}
+        values["late_frames"] = int(values["late_frames"])
+        values["wall_s"] = float(values["wall_s"])
+        values["counters"] = json.loads(str(values["counters"]))
+        return cls(**values)
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return str(value)
+
+
+def link_security(config: Config) -> LinkSecurity:
+    """The transport security of ``config.links.security`` as the drivers take it."""
+    return LinkSecurity(**dataclasses.asdict(config.links.security))
+
+
+def open_delay_line_node(config: Config, security: LinkSecurity, context=None):
+    """The emulated delay-line node for ``config.links.actuator`` (``"zmq"`` or ``"can"``).
+
+    Its stroke and per-frame slew step are the delay line's (``delay_line`` section), the
+    limits the controller also applies.
+    """
+    links = config.links
+    lines = config.delay_line_indices
+    dl = config.delay_line
+    limits = {"stroke_m": dl.carriage_stroke_m + dl.piezo_stroke_m,
+              "max_step_m": dl.slew_rate_m_s / config.ao.frame_rate_hz}
+    if links.actuator == "zmq":
+        from hil_sim.delay_line_node_zmq import ZmqDelayLineNode
+        return ZmqDelayLineNode(lines, links.actuator_command_endpoint, links.actuator_status_endpoint,
+                                security=security, context=context, **limits)
+    if links.actuator == "can":
+        from hil_sim.delay_line_node_can import CanDelayLineNode
+        return CanDelayLineNode(lines, interface=links.can.interface, channel=links.can.channel,
+                                bus_options=links.can.bus_options, **limits)
+    raise ValueError(f"links.actuator = {links.actuator!r}: the plant has an emulated node for 'zmq' "
+                     "and 'can' only (the 'virtual' backend needs no node)")
+
+
+class PlantNode:
+    """The plant, its emulated RTC and its delay-line node, stepped on one clock.
+
+    Parameters
+    ----------
+    config : Config
+        The run (``links`` gives the endpoints, the actuator backend and the security).
+    seed : int, optional
+        Overrides ``config.simulation.seed``.
+    pacing : {"lockstep", "realtime"}
+        See the module docstring.
+    answer_timeout_s : float
+        Lock-step: longest wait for the controller's answer to one AO frame, s.
+    start_timeout_s : float
+        Longest wait for the controller to subscribe and to reach every delay line, s.
+    rtc_options : dict, optional
+        Further arguments of :class:`EmulatedRTC` (e.g. ``faults``).
+    node_faults : callable, optional
+        Called with ``(node, time_s)`` before every tick: fault injection on the node side
+        (e.g. make it silent for a while).
+    """
+
+    def __init__(self, config: Config, seed: int | None = None, *, pacing: Pacing = "lockstep",
+                 answer_timeout_s: float = 2.0, start_timeout_s: float = 30.0,
+                 rtc_options: dict | None = None,
+                 node_faults: Callable[[Any, float], None] | None = None) -> None:
+        if pacing not in ("lockstep", "realtime"):
+            raise ValueError(f"pacing must be 'lockstep' or 'realtime', got {pacing!r}")
+        self.config = config
+        self.pacing = pacing
+        self.answer_timeout_s = float(answer_timeout_s)
+        self.start_timeout_s = float(start_timeout_s)
+        self.node_faults = node_faults
+        self.plant = HILPlant(config, seed=seed)
+        security = link_security(config)
+        links = config.links
+        # One context: the RTC starts the CURVE authenticator on it, the node's sockets use it too.
+        self.context = zmq.Context()
+        self.rtc = EmulatedRTC.from_plant(
+            self.plant, telemetry_endpoint=links.telemetry_endpoint, static_endpoint=links.static_endpoint,
+            security=security, context=self.context, dtype=np.float64,
+            fringe_endpoint=links.fringe_endpoint, **(rtc_options or {}))
+        self.node = open_delay_line_node(config, security, self.context)
+
+    # ------------------------------------------------------------------ start-up
+
+    def wait_for_controller(self) -> None:
+        """Serve static data until the controller subscribes and has reached every delay line.
+
+        Raises
+        ------
+        TimeoutError
+            If that does not happen within ``start_timeout_s``.
+        """
+        deadline = time.monotonic() + self.start_timeout_s
+        while time.monotonic() < deadline:
+            self.rtc.serve_static(timeout_s=0.0)
+            self.node.poll(0.0, timeout_s=0.005)
+            if self.rtc.has_subscriber() and self.node.all_lines_heard():
+                return
+        raise TimeoutError(
+            f"no controller within {self.start_timeout_s} s: subscribed to {self.rtc.endpoints[0]}: "
+            f"{self.rtc.has_subscriber()}, delay lines heard: {self.node.lines_heard()}"
+        )
+
+    # ------------------------------------------------------------------ run
+
+    def run(self, seconds: float, progress: Callable[[float], None] | None = None,
+            recorder: TelemetryRecorder | None = None) -> PlantRun:
+        """Step the plant for ``seconds`` of simulated time, publishing and obeying the links.
+
+        ``recorder`` (optional) is given every plant step, to record the run's telemetry.
+        """
+        plant, cfg = self.plant, self.config
+        n_ticks = int(round(seconds * cfg.simulation.clock_rate_hz))
+        if n_ticks > plant.n_ticks:
+            raise ValueError(f"seconds={seconds} exceeds simulation.duration_s={cfg.simulation.duration_s}")
+        n_bl = plant.geometry.n_baselines
+        n_lines = len(plant.delay_lines)
+        n_frames_max = n_ticks // plant.ticks_per_frame + 1
+        tick_time = np.empty(n_ticks)
+        residual = np.empty((n_ticks, n_bl))
+        true_opd = np.empty((n_ticks, n_bl))
+        frame_time = np.empty(n_frames_max)
+        frame_true = np.empty((n_frames_max, n_bl))
+        publish_ns = np.zeros(n_frames_max, dtype=np.int64)
+        arrival_ns = np.zeros((n_frames_max, n_lines), dtype=np.int64)
+        ft_t: list[float] = []
+        ft_m: list[np.ndarray] = []
+        names = plant.names
+        n_frames = 0
+        late = 0
+        ticks_per_s = int(round(cfg.simulation.clock_rate_hz))
+        dt = plant.dt_s
+        self.wait_for_controller()
+        setpoints = None
+        pending: tuple[np.ndarray, np.ndarray] | None = None
+        t_wall = time.perf_counter()
+        for tick in range(n_ticks):
+            t_sim = tick * dt
+            if self.pacing == "realtime":
+                self._idle_until(t_wall + tick * dt, t_sim, pending)
+            if self.node_faults is not None:
+                self.node_faults(self.node, t_sim)
+            step = plant.step(setpoints)
+            if recorder is not None:
+                recorder.add(step)
+            # The node reports the metrology readback of this tick in its next status.
+            self.node.positions_m = step.delay_line_readback_m
+            for m in step.fringe_measurements:
+                self.rtc.publish_fringe(m.index, round(m.available_s * 1e9), m.opd_m)
+                ft_t.append(m.time_s)
+                ft_m.append(m.opd_m)
+            if step.ao_frames:
+                heard = self.node.setpoints_received()
+                for frame in step.ao_frames:
+                    self.rtc.publish_frame(frame.telescope, frame.counter, _frame_timestamp_ns(frame.time_s),
+                                           frame.residual_slopes, frame.commands)
+                publish_ns[n_frames] = time.time_ns()
+                frame_time[n_frames] = step.time_s
+                frame_true[n_frames] = step.true_opd_m
+                if self.pacing == "lockstep":
+                    if not self._await_answer(heard, arrival_ns[n_frames]):
+                        late += 1
+                else:
+                    pending = (heard, arrival_ns[n_frames])
+                n_frames += 1
+            else:
+                self.node.poll(t_sim, timeout_s=0.0)
+            self.rtc.serve_static(timeout_s=0.0)
+            setpoints = self.node.targets_m
+            tick_time[tick] = step.time_s
+            residual[tick] = step.residual_opd_m
+            true_opd[tick] = step.true_opd_m
+            if progress is not None and (tick + 1) % ticks_per_s == 0:
+                progress((tick + 1) / cfg.simulation.clock_rate_hz)
+        wall = time.perf_counter() - t_wall
+        return PlantRun(
+            tick_time_s=tick_time, residual_opd_m=residual, true_opd_m=true_opd,
+            frame_time_s=frame_time[:n_frames], frame_true_opd_m=frame_true[:n_frames],
+            ft_time_s=np.array(ft_t), ft_opd_m=np.array(ft_m).reshape(-1, n_bl),
+            publish_ns=publish_ns[:n_frames], setpoint_arrival_ns=arrival_ns[:n_frames],
+            late_frames=late, counters=self.counters(), wall_s=wall,
+        )
+
+    def _idle_until(self, t_perf: float, t_sim: float, pending: tuple[np.ndarray, np.ndarray] | None) -> None:
+        """Real time: poll the node (and mark answers as they arrive) until ``t_perf``."""
+        while True:
+            remaining = t_perf - time.perf_counter()
+            if remaining <= 0.0:
+                return
+            # poll() wakes on a message, so arrival times are not quantised to the clock tick.
+            self.node.poll(t_sim, timeout_s=min(remaining, 0.0005))
+            if pending is not None:
+                _mark_arrivals(self.node, *pending)
+
+    def _await_answer(self, heard_before: np.ndarray, arrival_row: np.ndarray) -> bool:
+        """Lock-step: poll the node until every line got one more setpoint; False on timeout."""
+        deadline = time.monotonic() + self.answer_timeout_s
+        t_sim = self.plant.time_s
+        while True:
+            self.node.poll(t_sim, timeout_s=0.001)
+            done = _mark_arrivals(self.node, heard_before, arrival_row)
+            if done:
+                return True
+            if time.monotonic() > deadline:
+                return False
+            self.rtc.serve_static(timeout_s=0.0)
+
+    def counters(self) -> dict:
+        """Counters of the emulated RTC, the delay-line node and the injected faults."""
+        rtc = self.rtc
+        faults = [] if rtc.faults is None else (
+            list(rtc.faults.values()) if isinstance(rtc.faults, dict) else [rtc.faults])
+        return {
+            "rtc": {"published": {k.decode(): v for k, v in rtc.published.items()},
+                    "static_requests": dict(rtc.static_requests),
+                    "injected": [dict(f.log) for f in faults]},
+            "node": self.node.counters(),
+        }
+
+    def close(self) -> None:
+        """Close the sockets and the bus."""
+        try:
+            self.node.close()
+            self.rtc.close()
+        finally:
+            self.context.term()
+
+    def __enter__(self) -> PlantNode:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _mark_arrivals(node, heard_before: np.ndarray, arrival_row: np.ndarray) -> bool:
+    now = time.time_ns()
+    heard = node.setpoints_received()
+    new = (heard > heard_before) & (arrival_row == 0)
+    arrival_row[new] = now
+    return bool(np.all(heard > heard_before))
+
+
+def _frame_timestamp_ns(time_s: float) -> int:
+    """Wire timestamp of an AO frame: the simulated exposure time, ns (the plant's clock)."""
+    return int(round(time_s * 1e9))
+
+
+def plant_process_main(config: Config, seconds: float, result_path: str, seed: int | None = None,
+                       record_dir: str | None = None, node_options: dict | None = None) -> None:
+    """Entry point of the plant process (``multiprocessing`` spawn target): run and save.
+
+    ``node_options`` are further arguments of :class:`PlantNode` (``pacing``,
+    ``answer_timeout_s``, ``rtc_options``, ``node_faults``; all picklable). With
+    ``record_dir`` the run's telemetry is also written there (NPZ per telescope).
+    """
+    with PlantNode(config, seed=seed, **(node_options or {})) as node:
+        recorder = None if record_dir is None else TelemetryRecorder(node.plant)
+        run = node.run(seconds, recorder=recorder)
+    if recorder is not None:
+        recorder.write(record_dir, formats=("npz",), overwrite=True)
+    run.save(result_path)
