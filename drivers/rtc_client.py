@@ -172,6 +172,10 @@ class RTCClient:
         self.gaps: dict[str, int] = {name: 0 for name in names}
         self._by_topic = {_AO_PREFIX + name.encode("ascii"): name for name in names}
         self._last: dict[str, int | None] = {name: None for name in names}
+        # FT exposures are counted like AO frames: a duplicate applied twice would double a
+        # woofer step, a reordered one would apply an old error.
+        self._last_fringe: int | None = None
+        self.fringe_gaps = 0
         self._pending: dict[int, dict[str, AOWireFrame]] = {}
         self._sets_completed = 0
         self._sets_incomplete = 0
@@ -254,7 +258,7 @@ class RTCClient:
         for name in self.telescopes:
             out[name] = {**self.ledgers[name].as_dict(), "gaps": self.gaps[name]}
         out[OTHER_TOPICS] = self.ledgers[OTHER_TOPICS].as_dict()
-        out[FRINGE_TRACKER] = self.ledgers[FRINGE_TRACKER].as_dict()
+        out[FRINGE_TRACKER] = {**self.ledgers[FRINGE_TRACKER].as_dict(), "gaps": self.fringe_gaps}
         out["frame sets"] = {
             "completed": self._sets_completed,
             "incomplete": self._sets_incomplete,
@@ -399,6 +403,13 @@ class RTCClient:
         ledger.received += 1
         ledger.decoded += 1
         ledger.used += 1
+        n, last = measurement.counter, self._last_fringe
+        if last is not None and n <= last:
+            ledger.reject("duplicate" if n == last else "stale")
+            return None
+        if last is not None and n > last + 1:
+            self.fringe_gaps += n - last - 1
+        self._last_fringe = n
         return measurement
 
     def _assemble(self, name: str, frame: AOWireFrame) -> FrameSet | None:

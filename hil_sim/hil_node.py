@@ -323,6 +323,10 @@ class PlantNode:
     def close(self) -> None:
         """Close the sockets and the bus."""
         try:
+            self.rtc.flush()
+            # The sockets close with linger 0: give the I/O thread a moment to hand the last
+            # messages to the controller, which drains them before it counts.
+            time.sleep(0.1)
             self.node.close()
             self.rtc.close()
         finally:

@@ -1,8 +1,11 @@
 """``prex hil``: the closed loop on the simulated VLTI, open loop vs FT only vs P-REx + FT.
 
-This first version runs plant and controller in one process; the run over
-real transports (plant and controller in separate processes over ZeroMQ, the
-actuator on CAN or ZeroMQ) replaces it with the real-time links.
+By default the plant (with its emulated RTC and delay-line node) and the controller run in
+separate processes and meet only on the real-time links (ZeroMQ ipc, the actuator on
+ZeroMQ): :func:`prex_ctrl.cli.hil_links.run_over_links`. ``--links tcp`` uses loopback TCP with
+CURVE keys made for the run, ``--actuator can`` a python-can bus between the processes, and
+``--links in-process`` the single-process loop (:func:`run_closed_loop`); lock-stepped, all
+give the same figures for the same seed.
 """
 
 from __future__ import annotations
@@ -10,11 +13,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 
 from prex_ctrl.config import load_config
 
+#: How plant and controller meet (``--links``).
+LINKS = ("ipc", "tcp", "in-process")
 #: Fringe-tracker settings the default run compares (the packaged presets).
 SETTINGS = {"bright": "vlti_gravity", "faint": "fringe_tracker_faint"}
 
@@ -37,6 +43,14 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--seconds", type=float, default=15.0, help="simulated seconds per mode (default 15)")
     parser.add_argument("--seed", type=int, default=None, help="overrides simulation.seed")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
+    parser.add_argument("--links", choices=LINKS, default="ipc",
+                        help="how plant and controller meet: ipc (default; separate processes over ZeroMQ ipc), "
+                             "tcp (loopback TCP with CURVE), in-process (one process, no sockets)")
+    parser.add_argument("--actuator", choices=("zmq", "can"), default="zmq",
+                        help="delay-line link with --links ipc/tcp: zmq (default) or can (python-can bus "
+                             "between the processes)")
+    parser.add_argument("--report", metavar="DIR", default=None,
+                        help="write figures, a summary JSON and the open-loop telemetry (for prex replay) to DIR")
     parser.set_defaults(run=run)
 
 
@@ -57,9 +71,18 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--seconds {args.seconds}: at least 5 s (the wind needs 2 s, the fade-in 0.5 s)")
     settings = {args.config: args.config} if args.config else SETTINGS
     summary = {}
+    report: dict[str, list] = {}
+    configs: dict[str, object] = {}
     for label, source in settings.items():
         config = load_config(source, overrides={"simulation.duration_s": args.seconds})
-        results = compare_modes(config, args.seconds, seed=args.seed, progress=_progress(label, args.seconds))
+        record_dir = None
+        if args.report:
+            record_dir = Path(args.report) / _slug(label) / "telemetry"
+        runner = _runner(args.links, args.actuator, record_dir)
+        results = compare_modes(config, args.seconds, seed=args.seed, progress=_progress(label, args.seconds),
+                                runner=runner)
+        report[_slug(label)] = results
+        configs[_slug(label)] = config
         print(file=sys.stderr)
         summary[label] = {
             "config": config.name,
@@ -75,6 +98,45 @@ def run(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"\n{label} ({config.name}), residual OPD per baseline:")
             print(format_table(results))
+    if args.report:
+        from prex_ctrl.reporting.hil_report import write_hil_report
+        path = write_hil_report(args.report, report, configs=configs)
+        if not args.json:
+            print(f"\nreport: {path}")
     if args.json:
         print(json.dumps(summary, indent=2))
     return 0
+
+
+def _slug(label: str) -> str:
+    """A folder name for a setting label (a preset name or a file path)."""
+    return Path(label).stem if label.endswith(".toml") else label
+
+
+def _runner(links: str, actuator: str, record_dir: Path | None):
+    """One mode's run for ``--links``; the open-loop run records its telemetry to ``record_dir``."""
+    if links == "in-process":
+        from prex_ctrl.cli.closed_loop import run_closed_loop
+
+        if record_dir is None:
+            return run_closed_loop
+
+        def in_process(config, mode, *args, step_observer=None, **kwargs):
+            if mode != "open":
+                return run_closed_loop(config, mode, *args, **kwargs)
+            from hil_sim.plant import HILPlant
+            from hil_sim.recorder import TelemetryRecorder
+            recorder = TelemetryRecorder(HILPlant(config, seed=kwargs.get("seed")))
+            result = run_closed_loop(config, mode, *args, step_observer=recorder.add, **kwargs)
+            recorder.write(record_dir, formats=("npz",), overwrite=True)
+            return result
+
+        return in_process
+    from prex_ctrl.cli.hil_links import run_over_links
+
+    def over_links(config, mode, *args, step_observer=None, **kwargs):
+        return run_over_links(config, mode, *args, transport=links, actuator=actuator,
+                              record_dir=str(record_dir) if (record_dir is not None and mode == "open") else None,
+                              **kwargs)
+
+    return over_links

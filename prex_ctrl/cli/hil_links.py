@@ -175,6 +175,8 @@ def run_over_links(
                 return not plant.is_alive()
 
             node.run(until_counter=n_frames - 1, should_stop=stop, idle_timeout_s=30.0)
+            plant.join(timeout=60.0)
+            node.drain()  # what the plant sent after the last frame (FT, faults held back)
         finally:
             if node is not None:
                 node.close()

@@ -142,6 +142,7 @@ class ControllerNode:
         self._status_period_s = 1.0 / links.status_rate_hz
         self._next_status = 0.0
         self.frozen = False
+        self.freezes = 0
         self.last_counter: int | None = None
         self.log = ControllerLog()
         self.record = bool(record)
@@ -180,6 +181,7 @@ class ControllerNode:
         if not acted and not self.frozen and self.rtc.stalled:
             # No telemetry: nothing to predict from; hold rather than extrapolate.
             self.frozen = True
+            self.freezes += 1
             self.actuator.hold("telemetry stalled")
         self.actuator.poll_status(timeout_s=0.0)
         if now >= self._next_status:
@@ -235,6 +237,15 @@ class ControllerNode:
             if idle_timeout_s is not None and self._started and now - last_frame > idle_timeout_s:
                 return
 
+    def drain(self, quiet_s: float = 0.2) -> None:
+        """Handle whatever is still queued, until the links have been quiet for ``quiet_s``."""
+        quiet_since = time.monotonic()
+        while time.monotonic() - quiet_since < quiet_s:
+            before = self.rtc.counters()
+            self.step(timeout_s=0.02)
+            if self.rtc.counters() != before:
+                quiet_since = time.monotonic()
+
     # ------------------------------------------------------------------ status
 
     def verdict(self) -> str:
@@ -266,6 +277,7 @@ class ControllerNode:
             "predicted_opd_m": predicted,
             "commands_m": {str(line): float(v) for line, v in zip(self.actuator.lines, setpoints)},
             "counters": {"rtc": self.rtc.counters(), "actuator": self.actuator.counters(),
+                         "freezes": self.freezes, "alarms": list(self.actuator.alarms),
                          "controller": _jsonable(self.controller.counters)},
         }
 

@@ -1,0 +1,103 @@
+"""The closed loop over the real-time links: plant and controller in separate processes.
+
+Every run here spawns a plant process (hil_sim.hil_node) that meets this process's
+ControllerNode only on ZeroMQ (and a python-can bus for the CAN actuator). Lock-stepped,
+the run must be the in-process run of the same seed to the wire's 1 nm setpoint
+resolution; with faults injected the loop must keep running (or reach the documented
+safe state) with the ledgers exact.
+"""
+
+import numpy as np
+import pytest
+
+from hil_sim.message_faults import MessageFaults
+from hil_sim.node_faults import SilentBetween
+from prex_ctrl.cli.closed_loop import run_closed_loop
+from prex_ctrl.cli.hil_links import run_over_links
+from prex_ctrl.config import load_config
+
+SECONDS = 5.0
+GAIN = 0.2
+TWO_UTS = [{"name": "U1", "x_m": -9.925, "y_m": -20.335}, {"name": "U2", "x_m": 14.887, "y_m": 30.502}]
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load_config(None, overrides={"simulation.duration_s": SECONDS, "array.telescopes": TWO_UTS})
+
+
+@pytest.fixture(scope="module")
+def in_process(config):
+    return run_closed_loop(config, "prex+woofer", SECONDS, woofer_gain=GAIN, crossover_hz=0.0)
+
+
+def _ledger_exact(counters: dict, names=("U1", "U2")) -> None:
+    rtc = counters["links"]["controller"]["rtc"]
+    for name in (*names, "fringe tracker", "other topics"):
+        entry = rtc[name]
+        assert entry["received"] == entry["used"] + sum(entry["dropped"].values()), (name, entry)
+    status = counters["links"]["controller"]["actuator"]["status"]
+    assert status["received"] == status["used"] + sum(status["dropped"].values())
+    node = counters["links"]["plant"]["node"]["ledger"]
+    assert node["received"] == node["used"] + sum(node["dropped"].values())
+
+
+@pytest.mark.parametrize("transport, actuator", [("ipc", "zmq"), ("tcp", "zmq"), ("ipc", "can")])
+def test_lockstep_run_over_the_links_is_the_in_process_run(config, in_process, transport, actuator):
+    over = run_over_links(config, "prex+woofer", SECONDS, woofer_gain=GAIN, crossover_hz=0.0,
+                          transport=transport, actuator=actuator)
+    frames = int(SECONDS * config.ao.frame_rate_hz)
+    rtc = over.counters["links"]["controller"]["rtc"]
+    assert rtc["frame sets"]["completed"] == frames and over.counters["links"]["late_frames"] == 0
+    assert not np.isnan(over.setpoints_m).any()
+    # Setpoints travel as integer nm: each line differs by <= 0.5 nm, a baseline by <= 1 nm.
+    np.testing.assert_allclose(over.setpoints_m, np.array(in_process.setpoints_m), rtol=0, atol=0.6e-9)
+    assert np.max(np.abs(over.residual_opd_m - in_process.residual_opd_m)) < 1.5e-9
+    np.testing.assert_allclose(over.rms_m, in_process.rms_m, rtol=0.02)
+    np.testing.assert_allclose(over.prex_opd_m, in_process.prex_opd_m, rtol=0, atol=1e-12)
+    _ledger_exact(over.counters)
+
+
+def test_telemetry_faults_keep_the_loop_running_and_the_ledger_exact(config, in_process):
+    faults = MessageFaults(np.random.default_rng(7), drop=0.01, duplicate=0.01, reorder=0.01, truncate=0.01,
+                           corrupt=0.01, stall=(2.6, 2.9))
+    over = run_over_links(config, "prex+woofer", SECONDS, woofer_gain=GAIN, crossover_hz=0.0,
+                          plant_options={"answer_timeout_s": 0.02, "rtc_options": {"faults": faults}})
+    links = over.counters["links"]
+    injected = links["plant"]["rtc"]["injected"][0]
+    rtc = links["controller"]["rtc"]
+    _ledger_exact(over.counters)
+    dropped = {}
+    for name in ("U1", "U2", "fringe tracker"):
+        for reason, n in rtc[name]["dropped"].items():
+            dropped[reason] = dropped.get(reason, 0) + n
+    # Damaged messages are dropped with the reason their damage gives (a cut FT payload may
+    # end inside its OPD array: "shape mismatch"); duplicates as such, every one of them.
+    damaged = sum(dropped.get(r, 0) for r in ("truncated", "shape mismatch", "bad magic", "unknown version"))
+    assert injected.get("truncate", 0) > 0 and injected.get("corrupt", 0) > 0
+    assert damaged == injected["truncate"] + injected["corrupt"], (dropped, injected)
+    assert dropped.get("bad magic", 0) + dropped.get("unknown version", 0) == injected["corrupt"]
+    assert dropped.get("duplicate", 0) == injected.get("duplicate", 0) > 0
+    # 0.3 s of both telescopes' frames (500 Hz) and of the FT (1 kHz) never sent.
+    assert injected.get("stall", 0) >= 2 * 140 + 280
+    # The stall froze the tweeter and held the delay lines; the loop then resumed.
+    assert links["controller"]["freezes"] >= 1
+    assert rtc["frame sets"]["completed"] > 0.85 * SECONDS * config.ao.frame_rate_hz
+    assert links["controller"]["actuator"]["holds"] >= 2
+    # During the stall the setpoints did not change (no frames: nothing commanded).
+    stalled = (over.frame_time_s >= 2.62) & (over.frame_time_s < 2.88)
+    assert np.isnan(over.setpoints_m[stalled]).all()
+    # The fringe tracker and the woofer kept the residual at the FT-noise level.
+    assert np.all(over.rms_m < 5 * in_process.rms_m + 20e-9)
+
+
+def test_an_actuator_that_stops_answering_puts_the_loop_in_the_safe_state(config):
+    over = run_over_links(config, "prex+woofer", 4.0, woofer_gain=GAIN, crossover_hz=0.0,
+                          plant_options={"answer_timeout_s": 0.02, "node_faults": SilentBetween(2.0)})
+    links = over.counters["links"]
+    assert any("silent" in alarm for alarm in links["controller"]["alarms"])
+    assert links["controller"]["actuator"]["state"] == "safe"
+    lines = links["plant"]["node"]["lines"]
+    assert all(line["mode"] == "safe" for line in lines.values())
+    # After the alarm the controller commanded nothing more: the node's last setpoints stand.
+    _ledger_exact(over.counters)
