@@ -77,6 +77,10 @@ ESTIMATE_UID = "P-REx estimate"
 """UID of the `aotpy.AtmosphericParameters` entry that holds P-REx's estimates."""
 
 _ATMOSPHERE_UID = "Atmosphere"
+# aotpy's ESO translators' site-monitor entry (= drivers.eso_recording.SITE_MONITOR_UID; not
+# imported, since that module imports this one). Its layer wind blows *from* North through
+# East, not towards the record's frame, so it never supplies layers by default.
+_SITE_MONITOR_UID = "ESO ASM (Astronomical Site Monitor)"
 _UNNAMED_TELESCOPE = "Unnamed telescope"
 _R0_WAVELENGTH_M = 500e-9
 _ARCSEC_RAD = np.pi / (180.0 * 3600.0)
@@ -424,11 +428,19 @@ def _first_row(image) -> np.ndarray | None:
 
 def _atmosphere_fields(system, atmosphere_uid: str | None, sky_rotation_deg: float,
                        path) -> dict:
-    entries = [a for a in system.atmosphere_params if a.uid != ESTIMATE_UID]
+    """r0, L0 and layer fields of the chosen AtmosphericParameters entry (`read_aot`)."""
+    layers = True
     if atmosphere_uid is not None:
         entries = [a for a in system.atmosphere_params if a.uid == atmosphere_uid]
         if not entries:
             raise ValueError(f"{path}: no AtmosphericParameters with uid '{atmosphere_uid}'")
+    else:
+        entries = [a for a in system.atmosphere_params
+                   if a.uid not in (ESTIMATE_UID, _SITE_MONITOR_UID)]
+        if not entries:
+            # The site monitor alone still gives r0 from its seeing, but no layers.
+            entries = [a for a in system.atmosphere_params if a.uid == _SITE_MONITOR_UID]
+            layers = False
     if not entries:
         return {}
     atm = entries[0]
@@ -444,6 +456,8 @@ def _atmosphere_fields(system, atmosphere_uid: str | None, sky_rotation_deg: flo
         r0_at_wl = None
     if r0_at_wl is not None:
         out["r0_m"] = r0_at_wl * (_R0_WAVELENGTH_M / wavelength) ** 1.2  # r0 ~ lambda^(6/5)
+    if not layers:
+        return out
     l0 = _first_row(atm.layers_l0)
     if l0 is not None and l0.size:
         out["L0_m"] = float(np.mean(l0))
@@ -493,7 +507,10 @@ def read_aot(path: str | os.PathLike, *, wfs_uid: str | None = None,
         CIAO translation has none); the measurements are then taken as row-major.
     atmosphere_uid : str, optional
         AtmosphericParameters entry for r0, L0 and layers; default: the first one that is
-        not `ESTIMATE_UID`. Layer values are taken from its first time row.
+        neither `ESTIMATE_UID` nor the ESO site monitor's
+        (`drivers.eso_recording.SITE_MONITOR_UID`, whose wind is the direction it blows
+        *from*, North through East); the site monitor alone gives only r0, from its
+        seeing. Layer values are taken from the entry's first time row.
     sky_rotation_deg : float
         Subtracted from AOT's North-through-East wind directions to get the record's
         directions (deg CCW from WFS +x).

@@ -447,3 +447,42 @@ def test_aot_minimal_record(rng, tmp_path):
                             "frame_counter", "timestamp_s", "telescope", "r0_m", "L0_m",
                             "layer_weights", "pixel_scale_arcsec", "loop_delay_frames"))
     assert back.telescope_diameter_m == 4.5 and back.subap_pitch_m == 0.5
+
+
+def test_aot_from_an_eso_recording_keeps_the_site_wind_out_of_the_layers(rng, tmp_path):
+    """The site monitor's wind (from, North through East) is never the record's layer wind."""
+    from drivers.eso_recording import SITE_MONITOR_UID
+    from drivers.telemetry_aot import _SITE_MONITOR_UID, write_aosystem
+    from drivers.telemetry_reader import read_telemetry_source
+    from hil_sim.eso_recording_writer import write_ciao_recording
+
+    assert _SITE_MONITOR_UID == SITE_MONITOR_UID  # one name for the one entry
+    speed, origin = 9.0, 230.0  # unlike any of make_record's layers
+    folder = write_ciao_recording(make_record(rng), tmp_path / "CIAO_LOOP_2018-06-27",
+                                  site_wind_speed_m_s=speed, site_wind_direction_deg=origin)
+    source = read_telemetry_source(folder)
+    out = tmp_path / "ciao.fits"
+    write_aosystem(source.aosystem(), out)
+    uids = [a.uid for a in aotpy.AOSystem.read_from_file(out).atmosphere_params]
+    assert uids[0] == SITE_MONITOR_UID and "AO System" in uids  # the case that went wrong
+
+    again = read_telemetry_source(out)
+    assert (again.site_wind_speed_m_s, again.site_wind_from_deg) == (speed, origin)
+    # The AO system's entry is chosen: its seeing gives r0, and it has no layers.
+    assert again.record.layer_wind_speeds_m_s is None
+    assert again.record.layer_wind_directions_deg is None
+    assert again.record.r0_m == pytest.approx(source.record.r0_m, rel=1e-12)
+    # Asked for by name, the site monitor's entry is still read as it stands.
+    named = read_aot(out, atmosphere_uid=SITE_MONITOR_UID)
+    np.testing.assert_array_equal(named.layer_wind_speeds_m_s, [speed])
+    np.testing.assert_array_equal(named.layer_wind_directions_deg, [origin])
+
+    # With the site monitor as the only entry, its seeing alone gives r0, still no layers.
+    system = aotpy.AOSystem.read_from_file(out)
+    site = [a for a in system.atmosphere_params if a.uid == SITE_MONITOR_UID]
+    system.atmosphere_params = site
+    system.write_to_file(tmp_path / "site_only.fits")
+    alone = read_aot(tmp_path / "site_only.fits")
+    seeing_rad = float(np.mean(site[0].seeing)) * ARCSEC
+    assert alone.r0_m == pytest.approx(0.98 * 500e-9 / seeing_rad, rel=1e-12)
+    assert alone.layer_wind_speeds_m_s is None and alone.layer_wind_directions_deg is None
