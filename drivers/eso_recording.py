@@ -68,7 +68,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.telemetry_aot import aot_subaperture_mask, record_from_aosystem
+from drivers.telemetry_aot import SITE_MONITOR_UID, aot_subaperture_mask, record_from_aosystem
 from drivers.telemetry_record import TelemetryRecord
 
 __all__ = [
@@ -85,7 +85,7 @@ __all__ = [
 ]
 
 #: UID aotpy's ESO translators give the site monitor's AtmosphericParameters.
-SITE_MONITOR_UID = "ESO ASM (Astronomical Site Monitor)"
+
 
 _ARCSEC_RAD = math.pi / 648000.0
 _GPAO_FOLDER = re.compile(r".*\d{8}T\d{6}-(?P<pipeline>.*)LoopRecorder")

@@ -80,7 +80,8 @@ _ATMOSPHERE_UID = "Atmosphere"
 # aotpy's ESO translators' site-monitor entry (= drivers.eso_recording.SITE_MONITOR_UID; not
 # imported, since that module imports this one). Its layer wind blows *from* North through
 # East, not towards the record's frame, so it never supplies layers by default.
-_SITE_MONITOR_UID = "ESO ASM (Astronomical Site Monitor)"
+SITE_MONITOR_UID = "ESO ASM (Astronomical Site Monitor)"
+_SITE_MONITOR_UID = SITE_MONITOR_UID
 _UNNAMED_TELESCOPE = "Unnamed telescope"
 _R0_WAVELENGTH_M = 500e-9
 _ARCSEC_RAD = np.pi / (180.0 * 3600.0)

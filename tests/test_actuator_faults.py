@@ -274,3 +274,19 @@ def test_safe_state_ignores_setpoints_until_the_reset_then_a_track():
 def test_faulty_bus_rejects_bad_probabilities():
     with pytest.raises(ValueError, match="error_rate must be a probability"):
         FaultyBus(can.Bus(interface="virtual", channel="x"), np.random.default_rng(0), error_rate=1.5)
+
+
+def test_first_setpoint_is_slew_limited_from_where_the_line_reports_after_start_up_holds():
+    """Start-up holds do not make the stroke centre the slew reference: the reported position is."""
+    act, node, cbus, nbus = can_pair()
+    try:
+        node.positions_m = np.full(len(LINES), 0.4e-3)  # the lines sit 0.4 mm from the centre
+        act.hold("start-up")
+        for _ in range(5):
+            node.poll(0.0, timeout_s=0.01)
+            act.poll_status(timeout_s=0.01, now_s=0.0)
+        step = LIMITS["max_step_m"]
+        sent = act.send(np.full(len(LINES), 0.4e-3 + 0.5 * step), now_s=0.001)
+        np.testing.assert_allclose(sent, 0.4e-3 + 0.5 * step, rtol=0, atol=1e-9)  # not dragged to 0
+    finally:
+        close_all(act, node, cbus, nbus)

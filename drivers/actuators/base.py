@@ -209,6 +209,7 @@ class ActuatorBackend(abc.ABC):
         self._index = {line: i for i, line in enumerate(self.lines)}
         self._last_nm = np.round(self._centre * 1e9).astype(np.int64)
         self._started = False
+        self._tracking = False  # a track command went out: the slew reference is ours from then on
         # Next sequence per line (uint32). It starts at 1 so that a node's "nothing applied
         # yet" echo (0) never looks like an echo of this backend's first command.
         self._sequence = np.ones(n, dtype=np.int64)
@@ -376,7 +377,7 @@ class ActuatorBackend(abc.ABC):
         self._latest[status.line] = status
         if self._now_s is not None:
             self._last_status_s[i] = self._now_s
-        if not self._started:  # slew reference before the first setpoint: where the line is
+        if not self._tracking:  # slew reference before the first setpoint: where the line is
             self._last_nm[i] = min(max(round(status.position_m * 1e9), self._lo_nm[i]), self._hi_nm[i])
         if status.faults & DelayLineFault.DRIVE and self.state != "safe":
             self.safe_state(f"line {status.line} drive fault")
@@ -512,6 +513,7 @@ class ActuatorBackend(abc.ABC):
             self._last_nm[i] = nm
             self._counts["frames sent"] += 1
         self._started = True
+        self._tracking |= command == Command.TRACK
         if self._now_s is not None:
             # Silence is measured from the first command, not from construction.
             self._last_status_s[np.isnan(self._last_status_s)] = self._now_s
