@@ -320,6 +320,7 @@ def test_can_over_udp_multicast_between_two_processes(channel):
 # ---------------------------------------------------------------------------- hardware
 
 
+@pytest.mark.hardware
 @pytest.mark.skipif(not os.environ.get("PREX_CAN_CHANNEL"),
                     reason="hardware: set PREX_CAN_CHANNEL (e.g. can0 or vcan0) with a node on the bus")
 def test_socketcan_hardware_echoes_setpoints():
