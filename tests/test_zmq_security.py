@@ -253,3 +253,52 @@ def test_one_authenticator_per_context(keys, tmp_path):
     finally:
         authenticator_for(ctx).stop()
         ctx.term()
+
+
+@pytest.mark.parametrize("intruder", ["plain", "stranger", "impostor-server-key"])
+def test_an_unauthenticated_peer_cannot_command_the_actuator(keys, intruder):
+    """The CURVE delay-line node obeys the enrolled controller only; nobody else moves it."""
+    from drivers.actuator_wire import encode_command
+    from drivers.actuators import open_actuator
+    from hil_sim.delay_line_node_zmq import ZmqDelayLineNode
+
+    ctx = zmq.Context()
+    auth = start_authenticator(ctx, server_security(keys))
+    node = ZmqDelayLineNode([0], "tcp://127.0.0.1:*", "tcp://127.0.0.1:*", security=server_security(keys),
+                            context=ctx, stroke_m=1e-3)
+    rogue = ctx.socket(zmq.PUB)
+    rogue.linger = 0
+    if intruder == "stranger":
+        secure_client(rogue, node.command_endpoint, client_security(keys, client="stranger"))
+    elif intruder == "impostor-server-key":
+        secure_client(rogue, node.command_endpoint, client_security(keys, server="impostor"))
+    rogue.connect(node.command_endpoint)
+    try:
+        end = time.monotonic() + WAIT_MS / 1000
+        sequence = 1
+        while time.monotonic() < end:
+            rogue.send_multipart(encode_command(0, sequence, time.time_ns(), 400_000))  # 0.4 mm
+            sequence += 1
+            node.poll(0.0, timeout_s=0.01)
+        assert node.ledger.as_dict()["received"] == 0 and node.targets_m[0] == 0.0
+        # The enrolled controller, over the same node, does command it.
+        with open_actuator("zmq", lines=[0], command_endpoint=node.command_endpoint,
+                           status_endpoint=node.status_endpoint, security=client_security(keys), context=ctx,
+                           stroke_m=1e-3, max_step_m=1e-3) as act:
+            end = time.monotonic() + 5.0
+            while not act.in_sync() and time.monotonic() < end:
+                act.hold("start-up")
+                node.poll(0.0, timeout_s=0.01)
+                act.poll_status(timeout_s=0.01, now_s=0.0)
+            assert act.in_sync()
+            act.send([2e-4], now_s=0.0)
+            for _ in range(50):
+                node.poll(0.0, timeout_s=0.01)
+                if node.targets_m[0] != 0.0:
+                    break
+            assert node.targets_m[0] == pytest.approx(2e-4, abs=1e-9)
+    finally:
+        rogue.close(0)
+        node.close()
+        auth.stop()
+        ctx.term()
