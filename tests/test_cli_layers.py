@@ -1,4 +1,4 @@
-"""``prex layers`` as a user runs it: montage, layer table, verdict, JSON, bad files."""
+"""``prex layers`` as a user runs it: montage, layer table, verdict, JSON, bad files, site wind."""
 
 import json
 import subprocess
@@ -8,14 +8,19 @@ import pytest
 
 from hil_sim.plant import HILPlant
 from hil_sim.recorder import record_run
+from prex_ctrl.cli.layers_command import site_comparison
 from prex_ctrl.config import load_config
+from prex_ctrl.wind_fit import WindEstimate
 
 ONE_UT = [{"name": "U1", "x_m": -9.925, "y_m": -20.335}]
+#: The CIAO folder's site monitor: 1 m/s below the simulated 10 m/s; the WFS +x axis points
+#: 90 deg East of North, so the layer moving towards 45 deg (WFS) blows from 45 + 90 + 180.
+CIAO_SITE_SPEED, CIAO_SKY_ROTATION = 9.0, 90.0
 
 
 def prex(*args):
     return subprocess.run([sys.executable, "-m", "prex_ctrl.cli.main", *args],
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=120, check=False)
 
 
 @pytest.fixture(scope="module")
@@ -25,6 +30,19 @@ def recordings(tmp_path_factory):
         config = load_config(preset, overrides={"simulation.duration_s": 4.0, "array.telescopes": ONE_UT})
         record_run(HILPlant(config)).write(folder, formats=("npz",))
     return folder
+
+
+@pytest.fixture(scope="module")
+def ciao_folder(tmp_path_factory):
+    """A raw ESO CIAO loop-data folder whose header carries the site monitor's wind."""
+    pytest.importorskip("aotpy")
+    from hil_sim.eso_recording_writer import write_ciao_recording
+
+    config = load_config("vlti_gravity", overrides={"simulation.duration_s": 2.5, "simulation.seed": 6,
+                                                    "array.telescopes": ONE_UT})
+    record = record_run(HILPlant(config)).records()[0]
+    return write_ciao_recording(record, tmp_path_factory.mktemp("eso") / "CIAO_2018-06-27T03-00",
+                                site_wind_speed_m_s=CIAO_SITE_SPEED, sky_rotation_deg=CIAO_SKY_ROTATION)
 
 
 def test_single_layer_json_figure_and_verdict(recordings, tmp_path):
@@ -38,6 +56,9 @@ def test_single_layer_json_figure_and_verdict(recordings, tmp_path):
     assert top["direction_deg"] == pytest.approx(45.0, abs=3.0)
     assert top["strength"] > 0.6 and len(payload["layers"]) == 1
     assert payload["figure"] == str(figure)
+    # a project NPZ carries no site monitor: the comparison keys are there and empty
+    assert payload["site_speed_m_s"] is None and payload["speed_minus_site_m_s"] is None
+    assert payload["direction_minus_site_deg"] is None
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and figure.stat().st_size > 30_000
     # the montage's offsets: 0 first (the template), then increasing up to ~0.48 s
     dts = [lag["dt_s"] for lag in payload["lags"]]
@@ -80,3 +101,56 @@ def test_bad_files_are_named_without_a_traceback(recordings, tmp_path):
 def test_bad_figure_path_is_named(recordings, tmp_path):
     result = prex("layers", str(recordings / "vlti_gravity_U1.npz"), "--figure", str(tmp_path / "m.jpg"))
     assert result.returncode == 2 and "m.jpg" in result.stderr and ".png" in result.stderr
+
+
+def test_eso_folder_is_compared_with_the_site_monitor(ciao_folder):
+    result = prex("layers", str(ciao_folder), "--json", "--sky-rotation-deg", str(CIAO_SKY_ROTATION))
+    assert result.returncode == 0, result.stderr
+    payload = json.loads(result.stdout)
+    assert payload["verdict"] == "single dominant layer"
+    assert payload["site_speed_m_s"] == CIAO_SITE_SPEED
+    assert payload["site_from_deg"] == pytest.approx((45.0 + CIAO_SKY_ROTATION + 180.0) % 360.0)
+    assert payload["sky_rotation_deg"] == CIAO_SKY_ROTATION
+    speed = payload["wind"]["speed_m_s"]
+    assert payload["speed_minus_site_m_s"] == pytest.approx(speed - CIAO_SITE_SPEED)
+    assert abs(payload["speed_minus_site_m_s"] - 1.0) < 0.5   # the simulated 10 m/s vs the site's 9
+    assert abs(payload["direction_minus_site_deg"]) < 3.0      # rotated to the sky, the winds agree
+    # the P-REx wind compared is the one prex wind (and prex survey) fit
+    wind = prex("wind", str(ciao_folder), "--json")
+    assert wind.returncode == 0, wind.stderr
+    assert speed == pytest.approx(json.loads(wind.stdout)["speed_m_s"], rel=1e-9)
+
+
+def test_site_line_in_the_table_needs_the_sky_rotation(ciao_folder):
+    result = prex("layers", str(ciao_folder))   # WFS axes taken as the sky's: 90 deg off
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    site = next(l for l in lines if "site monitor wind" in l)
+    assert f"{CIAO_SITE_SPEED:.2f} m/s from 315.0 deg" in site and "sky rotation 0 deg" in site
+    diff = next(l for l in lines if "P-REx - site" in l)
+    direction = float(diff.split("direction ")[-1].split()[0])
+    assert direction == pytest.approx(-CIAO_SKY_ROTATION, abs=3.0)
+    speed = float(diff.split("speed ")[-1].split()[0])
+    assert abs(speed - 1.0) < 0.5
+
+
+def _estimate(speed, direction):
+    nan = float("nan")
+    return WindEstimate(speed_m_s=speed, direction_deg=direction, vx_m_s=nan, vy_m_s=nan,
+                        speed_err_m_s=nan, direction_err_deg=nan, quality="ok")
+
+
+def test_site_comparison_conventions():
+    # towards 350 deg (WFS), rotated by 20 -> 10 deg on the sky; the site wind from 190 blows
+    # towards 10: no difference, across the 0/360 wrap
+    got = site_comparison(_estimate(12.0, 350.0), 10.5, 190.0, sky_rotation_deg=20.0)
+    assert got["speed_minus_site_m_s"] == pytest.approx(1.5)
+    assert got["direction_minus_site_deg"] == pytest.approx(0.0, abs=1e-9)
+    assert site_comparison(_estimate(12.0, 100.0), 10.0, 270.0)["direction_minus_site_deg"] == pytest.approx(10.0)
+    assert site_comparison(_estimate(12.0, 80.0), 10.0, 270.0)["direction_minus_site_deg"] == pytest.approx(-10.0)
+    # a speed without a direction, no site wind at all, no fitted wind
+    assert site_comparison(_estimate(12.0, 80.0), 10.0, None)["direction_minus_site_deg"] is None
+    assert site_comparison(_estimate(12.0, 80.0), None, None)["speed_minus_site_m_s"] is None
+    assert site_comparison(_estimate(float("nan"), float("nan")), 10.0, 270.0)["speed_minus_site_m_s"] is None
+    with pytest.raises(ValueError, match="--sky-rotation-deg"):
+        site_comparison(_estimate(12.0, 80.0), 10.0, 270.0, sky_rotation_deg=float("inf"))

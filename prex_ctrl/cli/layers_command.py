@@ -5,6 +5,9 @@ them (:func:`prex_ctrl.layer_detection.detect_layers`: speed, direction and stre
 layer) and the verdict of Perera et al. (2021) sec. 4.2: a single dominant layer (P-REx
 usable), multiple strong layers, or the single-layer wind fit's reason why not (e.g. a peak
 too central: a too slow layer or dome seeing; :func:`prex_ctrl.layer_detection.classify_wind`).
+Where the recording carries the site monitor's wind (an ESO loop-data folder, or an AOT file
+written from one: ``ESO TEL AMBI WINDSP/WINDDIR``), the P-REx wind is compared with it as in
+the paper's figure 10 and as ``prex survey`` does (:func:`site_comparison`).
 """
 
 from __future__ import annotations
@@ -18,11 +21,16 @@ import numpy as np
 
 from prex_ctrl.cli.wind_command import json_safe, pol_slopes_of
 from prex_ctrl.covariance_map import covariance_maps
-from prex_ctrl.layer_detection import LayerReport, classify_wind, default_layer_lags, detect_layers
-from prex_ctrl.subaperture_geometry import fully_illuminated_mask
+from prex_ctrl.layer_detection import (
+    LayerReport,
+    classify_wind,
+    default_layer_lags,
+    detect_layers,
+)
+from prex_ctrl.subaperture_geometry import fully_illuminated_mask, wind_fit_inputs
 from prex_ctrl.wind_fit import WindEstimate, choose_binning, estimate_wind
 
-__all__ = ["analyse_layers", "format_table", "layers_dict", "register", "run"]
+__all__ = ["analyse_layers", "format_table", "layers_dict", "register", "run", "site_comparison"]
 
 #: Fastest wind the offsets and the binning are designed for, m/s (as ``prex wind``).
 MAX_SPEED_M_S = 25.0
@@ -39,21 +47,26 @@ def register(commands: argparse._SubParsersAction) -> None:
             "with the wind in every map, track them into layers (speed, direction, strength) and "
             "give the verdict of Perera et al. 2021 sec. 4.2: a single dominant layer (P-REx "
             "usable), multiple strong layers, or why the wind fit fails (e.g. peak too central: "
-            "a slow layer or dome seeing)."
+            "a slow layer or dome seeing). Where the data carry the site monitor's wind (ESO TEL "
+            "AMBI WINDSP/WINDDIR: a raw ESO CIAO folder or an AOT file written from one) the P-REx "
+            "wind is compared with it (the paper's figure 10), as prex survey does."
         ),
         epilog=(
             "examples:\n"
             "  prex layers run_U1.npz --figure layers_U1.png\n"
             "  prex layers run_U1_aot.fits --json\n"
+            "  prex layers CIAO_2018-06-27T03-00 --sky-rotation-deg 90   (an ESO loop-data folder)\n"
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("file", help="telemetry file (.npz or AOT FITS)")
+    parser.add_argument("file", help="telemetry file (.npz or AOT FITS) or ESO loop-data folder")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--figure", metavar="PATH", help="write the covariance-map montage to this .png")
     parser.add_argument("--all-subapertures", action="store_true",
                         help="use the partly illuminated edge subapertures too")
     parser.add_argument("--maps", type=int, default=12, help="maps in the montage (default 12, at least 2)")
+    parser.add_argument("--sky-rotation-deg", type=float, default=0.0,
+                        help="WFS +x axis to North through East, deg, for the site comparison (default 0)")
     parser.set_defaults(run=run)
 
 
@@ -65,19 +78,22 @@ def analyse_layers(record, all_subapertures: bool = False) -> tuple[LayerReport,
     record : TelemetryRecord
         One telescope's telemetry.
     all_subapertures : bool
-        Keep the partly illuminated subapertures (default: the fully lit ones only).
+        Track the layers with the partly illuminated subapertures too (default: the fully lit
+        ones only).
 
     Returns
     -------
     report : LayerReport
     estimate : WindEstimate
-        The single-layer wind with the layer triage (:func:`classify_wind`).
+        The single-layer wind with the layer triage (:func:`classify_wind`), fitted as
+        ``prex wind`` and ``prex survey`` fit it: every valid subaperture at the centroid of
+        its lit part (:func:`prex_ctrl.subaperture_geometry.wind_fit_inputs`).
     maps : ndarray, shape (n_lags, 2N - 1, 2N - 1)
         Covariance maps, (m/m)^2, one per offset of ``lags``.
     lags : ndarray of int
         Offsets of the maps, frames (0 first).
     """
-    pol = pol_slopes_of(record)
+    all_pol = pol = pol_slopes_of(record)
     mask = record.subap_mask
     if not all_subapertures:
         diameter = record.telescope_diameter_m
@@ -91,7 +107,10 @@ def analyse_layers(record, all_subapertures: bool = False) -> tuple[LayerReport,
     report = detect_layers(pol, mask, rate, pitch, lags, binning=binning, max_speed_m_s=MAX_SPEED_M_S)
     lags = np.array([lp.lag_frames for lp in report.lags], dtype=np.int64)
     maps = covariance_maps(pol, mask, lags, binning=binning, dtype=np.float32)
-    estimate = classify_wind(estimate_wind(pol, mask, rate, pitch), report)
+    # One P-REx wind for prex wind, survey and layers (and so one comparison with the site).
+    geometry = wind_fit_inputs(record.subap_mask, record.telescope_diameter_m or None,
+                               record.central_obstruction_m)
+    estimate = classify_wind(estimate_wind(all_pol, record.subap_mask, rate, pitch, **geometry), report)
     return report, estimate, maps, lags
 
 
@@ -106,8 +125,69 @@ def verdict(report: LayerReport, estimate: WindEstimate) -> str:
     return "no layer tracked"
 
 
-def layers_dict(report: LayerReport, estimate: WindEstimate, file: str, figure: str | None = None) -> dict:
-    """The ``--json`` object: verdict, layers (strongest first), static layer, triage numbers, per-offset peaks."""
+def _wrap_deg(angle: float) -> float:
+    """An angle difference in [-180, 180), deg."""
+    return (angle + 180.0) % 360.0 - 180.0
+
+
+def site_comparison(estimate: WindEstimate, site_speed_m_s: float | None, site_from_deg: float | None,
+                    sky_rotation_deg: float = 0.0) -> dict:
+    """The P-REx wind against the site monitor's (Perera et al. 2021, figure 10).
+
+    The conventions of ``prex survey``: the site monitor gives the direction the wind blows
+    *from*, deg North through East; P-REx the direction the turbulence moves *towards*, deg
+    counter-clockwise from the WFS +x axis, turned to the sky by ``sky_rotation_deg``. So
+
+        direction_minus_site_deg = wrap(direction_deg + sky_rotation_deg - (site_from_deg + 180))
+
+    wrapped to [-180, 180).
+
+    Parameters
+    ----------
+    estimate : WindEstimate
+        P-REx's single-layer wind.
+    site_speed_m_s : float or None
+        Site monitor's speed, m/s (None: the data carry none).
+    site_from_deg : float or None
+        Where the site wind comes from, deg North through East (None: unknown).
+    sky_rotation_deg : float
+        WFS +x axis to North through East, deg.
+
+    Returns
+    -------
+    dict
+        ``site_speed_m_s``, ``site_from_deg``, ``sky_rotation_deg``, ``speed_minus_site_m_s``
+        (m/s) and ``direction_minus_site_deg`` (deg); a difference is None where either wind
+        is missing or the fit gave no wind.
+
+    Raises
+    ------
+    ValueError
+        When ``sky_rotation_deg`` is not finite.
+    """
+    if not math.isfinite(sky_rotation_deg):
+        raise ValueError(f"--sky-rotation-deg: expected a number, got {sky_rotation_deg}")
+    speed_diff = direction_diff = None
+    if site_speed_m_s is not None and math.isfinite(estimate.speed_m_s):
+        speed_diff = estimate.speed_m_s - site_speed_m_s
+        if site_from_deg is not None and math.isfinite(estimate.direction_deg):
+            towards_sky = estimate.direction_deg + sky_rotation_deg
+            direction_diff = _wrap_deg(towards_sky - (site_from_deg + 180.0))
+    return {"site_speed_m_s": site_speed_m_s, "site_from_deg": site_from_deg,
+            "sky_rotation_deg": sky_rotation_deg, "speed_minus_site_m_s": speed_diff,
+            "direction_minus_site_deg": direction_diff}
+
+
+def layers_dict(report: LayerReport, estimate: WindEstimate, file: str, figure: str | None = None,
+                site: dict | None = None) -> dict:
+    """The ``--json`` object: verdict, layers (strongest first), static layer, triage numbers, per-offset peaks.
+
+    ``site`` is :func:`site_comparison`'s dict; its keys are added at the top level (None
+    values without one), named as in ``prex survey``'s rows.
+    """
+    if site is None:
+        site = {"site_speed_m_s": None, "site_from_deg": None, "sky_rotation_deg": None,
+                "speed_minus_site_m_s": None, "direction_minus_site_deg": None}
     return json_safe({
         "file": file,
         "verdict": verdict(report, estimate),
@@ -122,11 +202,12 @@ def layers_dict(report: LayerReport, estimate: WindEstimate, file: str, figure: 
                  "speed_err_m_s": estimate.speed_err_m_s, "direction_err_deg": estimate.direction_err_deg},
         "lags": [lp.to_dict() for lp in report.lags],
         "figure": figure,
+        **site,
     })
 
 
-def format_table(report: LayerReport, estimate: WindEstimate, file: str) -> str:
-    """The layer table and the verdict."""
+def format_table(report: LayerReport, estimate: WindEstimate, file: str, site: dict | None = None) -> str:
+    """The layer table and the verdict; with ``site`` (:func:`site_comparison`) the site-monitor line."""
     lines = [f"{file}: {verdict(report, estimate)} (wind fit quality: {estimate.quality})"]
     if report.layers:
         lines.append(f"  {'layer':<6}{'speed m/s':>14}{'direction deg':>16}{'strength':>10}{'relative':>10}{'offsets':>9}")
@@ -142,28 +223,52 @@ def format_table(report: LayerReport, estimate: WindEstimate, file: str) -> str:
     if math.isfinite(report.dominant_share):
         lines.append(f"  strongest layer's share {report.dominant_share:.2f}, second/strongest "
                      f"{report.second_ratio:.2f}, single-wind piston-rate error {report.single_layer_error * 100:.0f} %")
+    if site is not None and site["site_speed_m_s"] is not None:
+        lines.append(_site_line(estimate, site))
     return "\n".join(lines)
 
 
+def _site_line(estimate: WindEstimate, site: dict) -> str:
+    """Two lines: the site monitor's wind, then P-REx minus site (n/a where a difference is None)."""
+    def signed(value, unit, digits):
+        return "n/a" if value is None else f"{value:+.{digits}f} {unit}"
+
+    origin = site["site_from_deg"]
+    where = "" if origin is None else f" from {origin:.1f} deg N through E"
+    return (f"  site monitor wind: {site['site_speed_m_s']:.2f} m/s{where} "
+            f"(sky rotation {site['sky_rotation_deg']:g} deg)\n"
+            f"  P-REx - site: speed {signed(site['speed_minus_site_m_s'], 'm/s', 2)}, direction "
+            f"{signed(site['direction_minus_site_deg'], 'deg', 1)} (P-REx wind {estimate.speed_m_s:.2f} m/s "
+            f"towards {estimate.direction_deg:.1f} deg, WFS axes)")
+
+
 def run(args: argparse.Namespace) -> int:
-    from drivers.telemetry_reader import read_telemetry
+    import warnings
+
+    from drivers.telemetry_reader import read_telemetry_source
 
     if args.maps < 2:
         raise ValueError(f"--maps {args.maps}: at least 2")
     if args.figure and not args.figure.lower().endswith(".png"):  # before minutes of work, not after
         raise ValueError(f"--figure {args.figure}: expected a .png file")
-    record = read_telemetry(args.file)
+    if not math.isfinite(args.sky_rotation_deg):
+        raise ValueError(f"--sky-rotation-deg: expected a number, got {args.sky_rotation_deg}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # aotpy's translation notes, as in prex survey
+        source = read_telemetry_source(args.file)
     print("prex layers: covariance maps and layer tracking ...", file=sys.stderr, flush=True)
-    report, estimate, maps, lags = analyse_layers(record, args.all_subapertures)
+    report, estimate, maps, lags = analyse_layers(source.record, args.all_subapertures)
+    site = site_comparison(estimate, source.site_wind_speed_m_s, source.site_wind_from_deg,
+                           args.sky_rotation_deg)
     figure = None
     if args.figure:
         from prex_ctrl.reporting.layer_plots import plot_layer_montage
 
         figure = str(plot_layer_montage(maps, lags, report, args.figure, title=args.file, max_maps=args.maps))
     if args.json:
-        print(json.dumps(layers_dict(report, estimate, args.file, figure), indent=2))
+        print(json.dumps(layers_dict(report, estimate, args.file, figure, site), indent=2))
     else:
-        print(format_table(report, estimate, args.file))
+        print(format_table(report, estimate, args.file, site))
         if figure:
             print(f"figure: {figure}")
     return 0
