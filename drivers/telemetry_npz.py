@@ -65,7 +65,8 @@ _OPTIONAL = (("pol_slopes", "pol_slopes"), ("frame_counter", "frame_counter"),
              ("layer_wind_direction", "layer_wind_directions_deg"))
 _SCALARS = {"frame_rate", "subap_pitch", "loop_delay_frames", "telescope_diameter",
             "central_obstruction", "wfs_wavelength", "wfs_pixel_scale_arcsec", "r0", "L0"}
-_KNOWN = {"format_version", "telescope"} | {k for k, _ in _REQUIRED + _LOOP + _OPTIONAL}
+#: Every key a version-1 telemetry NPZ may hold (any other is an error on reading).
+KNOWN_KEYS = {"format_version", "telescope"} | {k for k, _ in _REQUIRED + _LOOP + _OPTIONAL}
 
 
 def write_npz(record: TelemetryRecord, path: str | os.PathLike, *, overwrite: bool = False) -> None:
@@ -133,7 +134,7 @@ def read_npz(path: str | os.PathLike) -> TelemetryRecord:
             or int(version) != FORMAT_VERSION:
         raise ValueError(f"{path}: key 'format_version' is {version!r}, "
                          f"this reader supports {FORMAT_VERSION}")
-    unknown = sorted(set(data) - _KNOWN)
+    unknown = sorted(set(data) - KNOWN_KEYS)
     if unknown:
         raise ValueError(f"{path}: unknown key(s) {unknown} for format version {FORMAT_VERSION}")
 

@@ -704,10 +704,15 @@ def preset_names() -> list[str]:
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
 
 
+def _is_path(source: str) -> bool:
+    """A file path (not a preset name): ends in .toml or has a directory separator."""
+    return source.endswith(".toml") or "/" in source or "\\" in source
+
+
 def _read_toml(source: str | Path) -> tuple[dict, str]:
     """Read a preset by name or a TOML file by path; returns (table, label)."""
     text_source = str(source)
-    if not text_source.endswith(".toml") and "/" not in text_source and "\\" not in text_source:
+    if not _is_path(text_source):
         resource = resources.files(_PRESET_PACKAGE) / f"{text_source}.toml"
         if not resource.is_file():
             raise ConfigError(
@@ -734,6 +739,8 @@ def _resolve(source: str | Path, seen: tuple[str, ...] = ()) -> dict:
         raise ConfigError(f"{label}: base: expected a preset name or path, got {base!r}")
     if base in seen:
         raise ConfigError(f"{label}: base: circular reference through {base!r}")
+    if _is_path(base) and not Path(base).is_absolute() and _is_path(str(source)):
+        base = str(Path(source).parent / base)  # a relative base is relative to the file naming it
     return _merge(_resolve(base, seen + (str(source),)), table)
 
 

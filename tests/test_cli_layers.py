@@ -8,7 +8,7 @@ import pytest
 
 from hil_sim.plant import HILPlant
 from hil_sim.recorder import record_run
-from prex_ctrl.cli.layers_command import site_comparison
+from prex_ctrl.cli.site_wind import site_comparison
 from prex_ctrl.config import load_config
 from prex_ctrl.wind_fit import WindEstimate
 

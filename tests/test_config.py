@@ -106,3 +106,13 @@ def test_controller_section_defaults_and_errors():
         load_config(None, overrides={"controller.mode": "tweeter"})
     with pytest.raises(ConfigError, match=re.escape("controller.woofer_gain")):
         load_config(None, overrides={"controller.woofer_gain": 0.0})
+
+
+def test_a_relative_base_is_found_next_to_the_file_that_names_it(tmp_path, monkeypatch):
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "site.toml").write_text("[atmosphere]\nr0_m = 0.15\n")
+    (site / "night.toml").write_text('base = "site.toml"\n[simulation]\nseed = 7\n')
+    monkeypatch.chdir(tmp_path)  # not the files' folder
+    config = load_config(site / "night.toml")
+    assert config.atmosphere.r0_m == 0.15 and config.simulation.seed == 7

@@ -207,7 +207,7 @@ def test_npz_keys_match_the_reader():
 
     rows = _table_between(GUIDE.read_text(encoding="utf-8"), "npz-keys")
     documented = {key.strip("`") for row in rows[1:] for key in re.split(r",\s*", row[0])}
-    known = set(telemetry_npz._KNOWN)  # the reader's own list: any other key is an error
+    known = set(telemetry_npz.KNOWN_KEYS)  # the reader's own list: any other key is an error
     assert documented == known, (f"in the reader, not the guide: {sorted(known - documented)}; "
                                  f"in the guide, not the reader: {sorted(documented - known)}")
 
@@ -354,7 +354,7 @@ def test_example_runs(workspace, index):
 @pytest.mark.parametrize("name", [n for n in FILES if n.endswith(".toml")])
 def test_config_files_in_the_guide_load(workspace, name, monkeypatch):
     """Files load, except those the guide shows failing (an example with a non-zero exit uses them)."""
-    monkeypatch.chdir(workspace.folder)  # a `base` path is relative to the working directory
+    monkeypatch.chdir(workspace.folder)  # key files and outputs are relative to the working directory
     meant_to_fail = any(e.exit_code != 0 and name in " ".join(e.commands) for e in EXAMPLES)
     if meant_to_fail:
         with pytest.raises(ConfigError, match=re.escape(name)):

@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from prex_ctrl.cli.site_wind import site_comparison
 from prex_ctrl.cli.wind_command import json_safe, pol_slopes_of
 
 #: Columns of the CSV, in order.
@@ -128,10 +129,6 @@ def register(commands: argparse._SubParsersAction) -> None:
 # --------------------------------------------------------------------------- one source
 
 
-def _wrap_deg(angle: float) -> float:
-    return (angle + 180.0) % 360.0 - 180.0
-
-
 def _reason(quality: str, classification: str) -> tuple[bool, str]:
     """Usable?, and why (module docstring)."""
     from prex_ctrl.layer_detection import CLASS_MULTIPLE
@@ -223,12 +220,9 @@ def survey_source(path: str, options: SurveyOptions = SurveyOptions()) -> dict[s
                speed_err_m_s=estimate.speed_err_m_s, direction_err_deg=estimate.direction_err_deg,
                quality=estimate.quality, n_layers=len(report.layers),
                classification=report.classification, usable=usable, reason=reason)
-    if source.site_wind_speed_m_s is not None and math.isfinite(estimate.speed_m_s):
-        row["speed_minus_site_m_s"] = estimate.speed_m_s - source.site_wind_speed_m_s
-        if source.site_wind_from_deg is not None:
-            # The site gives where the wind comes from; P-REx where the turbulence goes.
-            towards_sky = estimate.direction_deg + options.sky_rotation_deg
-            row["direction_minus_site_deg"] = _wrap_deg(towards_sky - (source.site_wind_from_deg + 180.0))
+    site = site_comparison(estimate, source.site_wind_speed_m_s, source.site_wind_from_deg, options.sky_rotation_deg)
+    row.update(speed_minus_site_m_s=site["speed_minus_site_m_s"],
+               direction_minus_site_deg=site["direction_minus_site_deg"])
     if options.aot_out is not None and math.isfinite(estimate.speed_m_s):
         try:
             row["aot_out"] = _write_estimate(source, estimate, options)
