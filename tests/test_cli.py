@@ -75,3 +75,19 @@ def test_hil_bad_config_is_named(tmp_path):
     result = prex("hil", "--config", str(bad), "--seconds", "6")
     assert result.returncode == 2
     assert "atmosphere.r0_m: -1.0 is out of range" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_wind_writes_its_estimate_back_as_aot(recording, tmp_path):
+    from drivers.telemetry_aot import read_atmospheric_estimate
+    from drivers.telemetry_reader import read_telemetry
+
+    source = recording / "vlti_gravity_U1.npz"
+    result = prex("wind", str(source), "--json", "--write-aot", str(tmp_path / "aot"), "--sky-rotation-deg", "30")
+    assert result.returncode == 0, result.stderr
+    wind = json.loads(result.stdout)
+    out = tmp_path / "aot" / "vlti_gravity_U1_prex.fits"
+    back = read_atmospheric_estimate(out, sky_rotation_deg=30.0)
+    assert back["speed_m_s"].ravel()[0] == pytest.approx(wind["speed_m_s"], rel=1e-6)
+    assert back["direction_deg"].ravel()[0] == pytest.approx(wind["direction_deg"], abs=1e-4)
+    # The file is whole telemetry: it reads back and gives the same wind again.
+    assert read_telemetry(out).n_frames == read_telemetry(source).n_frames

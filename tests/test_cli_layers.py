@@ -154,3 +154,19 @@ def test_site_comparison_conventions():
     assert site_comparison(_estimate(float("nan"), float("nan")), 10.0, 270.0)["speed_minus_site_m_s"] is None
     with pytest.raises(ValueError, match="--sky-rotation-deg"):
         site_comparison(_estimate(12.0, 80.0), 10.0, 270.0, sky_rotation_deg=float("inf"))
+
+
+def test_layers_write_their_estimates_back_as_aot(tmp_path):
+    from drivers.telemetry_aot import read_atmospheric_estimate
+    from hil_sim.plant import HILPlant
+    from hil_sim.recorder import record_run
+    from prex_ctrl.config import load_config
+
+    plant = HILPlant(load_config(overrides={"simulation.duration_s": 3.0,
+                                            "array.telescopes": [{"name": "U1", "x_m": 0.0, "y_m": 0.0}]}))
+    paths = record_run(plant).write(tmp_path, formats=("npz",))
+    result = prex("layers", str(paths[0]), "--json", "--write-aot", str(tmp_path / "aot"))
+    assert result.returncode == 0, result.stderr
+    layers = json.loads(result.stdout)["layers"]
+    back = read_atmospheric_estimate(tmp_path / "aot" / f"{paths[0].stem}_prex.fits")
+    assert back["speed_m_s"].ravel()[0] == pytest.approx(layers[0]["speed_m_s"], rel=1e-6)

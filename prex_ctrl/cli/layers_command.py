@@ -66,6 +66,8 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--all-subapertures", action="store_true",
                         help="use the partly illuminated edge subapertures too")
     parser.add_argument("--maps", type=int, default=12, help="maps in the montage (default 12, at least 2)")
+    parser.add_argument("--write-aot", metavar="OUTDIR", default=None,
+                        help="also write the telemetry as AOT FITS with the layers as AtmosphericParameters")
     parser.add_argument("--sky-rotation-deg", type=float, default=0.0,
                         help="WFS +x axis to North through East, deg, for the site comparison (default 0)")
     parser.set_defaults(run=run)
@@ -213,6 +215,10 @@ def run(args: argparse.Namespace) -> int:
         from prex_ctrl.reporting.layer_plots import plot_layer_montage
 
         figure = str(plot_layer_montage(maps, lags, report, args.figure, title=args.file, max_maps=args.maps))
+    if args.write_aot:
+        from prex_ctrl.cli.aot_estimates import write_estimate_aot
+        out = write_estimate_aot(source, estimate, args.write_aot, args.sky_rotation_deg)
+        print(f"AOT with the layers: {out}", file=sys.stderr)
     if args.json:
         print(json.dumps(layers_dict(report, estimate, args.file, figure, site), indent=2))
     else:

@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from prex_ctrl.cli.aot_estimates import write_estimate_aot
 from prex_ctrl.cli.site_wind import site_comparison
 from prex_ctrl.cli.wind_command import json_safe, pol_slopes_of
 
@@ -143,29 +144,6 @@ def _reason(quality: str, classification: str) -> tuple[bool, str]:
     return False, quality
 
 
-def _write_estimate(source, estimate, options: SurveyOptions) -> str:
-    """The source as AOT with the layers (or the single wind) as P-REx's AtmosphericParameters."""
-    from drivers.telemetry_aot import add_atmospheric_estimate, atmospheric_estimate, write_aosystem
-
-    layers = [l for l in estimate.layers if math.isfinite(l.get("speed_m_s", math.nan))]
-    if layers:
-        speeds = [l["speed_m_s"] for l in layers]
-        directions = [l["direction_deg"] for l in layers]
-        weights = [l.get("relative_strength", l.get("strength", math.nan)) for l in layers]
-        weights = weights if all(math.isfinite(w) for w in weights) else None
-    else:
-        speeds, directions, weights = [estimate.speed_m_s], [estimate.direction_deg], [1.0]
-    system = source.aosystem()
-    add_atmospheric_estimate(system, atmospheric_estimate(
-        speeds, directions, weights, sky_rotation_deg=options.sky_rotation_deg))
-    out_dir = Path(options.aot_out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    name = source.path.name if source.path.is_dir() else source.path.stem
-    out = out_dir / f"{name}_prex.fits"
-    write_aosystem(system, out)
-    return str(out)
-
-
 def survey_source(path: str, options: SurveyOptions = SurveyOptions()) -> dict[str, Any]:
     """Analyse one telemetry source; never raises for bad data (the row says why).
 
@@ -225,7 +203,7 @@ def survey_source(path: str, options: SurveyOptions = SurveyOptions()) -> dict[s
                direction_minus_site_deg=site["direction_minus_site_deg"])
     if options.aot_out is not None and math.isfinite(estimate.speed_m_s):
         try:
-            row["aot_out"] = _write_estimate(source, estimate, options)
+            row["aot_out"] = str(write_estimate_aot(source, estimate, options.aot_out, options.sky_rotation_deg))
         except (ValueError, OSError) as exc:
             row["reason"] = f"{reason}; AOT not written: {exc}"
     return row

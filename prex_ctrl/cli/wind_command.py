@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from typing import Any
 
 import numpy as np
@@ -39,6 +40,10 @@ def register(commands: argparse._SubParsersAction) -> None:
         help="locate the subapertures at their grid positions (the paper's method), not at the centroids "
              "of their lit parts: CIAO's partly lit edge subapertures then bias the speed by ~+1.3 %%",
     )
+    parser.add_argument("--write-aot", metavar="OUTDIR", default=None,
+                        help="also write the telemetry as AOT FITS with the wind as AtmosphericParameters")
+    parser.add_argument("--sky-rotation-deg", type=float, default=0.0,
+                        help="WFS +x axis to North through East, deg, for the AOT directions (default 0)")
     parser.set_defaults(run=run)
 
 
@@ -89,9 +94,10 @@ def format_table(estimate: WindEstimate, file: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from drivers.telemetry_reader import read_telemetry
+    from drivers.telemetry_reader import read_telemetry_source
 
-    record = read_telemetry(args.file)
+    source = read_telemetry_source(args.file)
+    record = source.record
     pol = pol_slopes_of(record)
     first = int(round(args.start_s * record.frame_rate_hz))
     if not 0 <= first < pol.shape[0]:
@@ -103,4 +109,8 @@ def run(args: argparse.Namespace) -> int:
         pol[first:last], record.subap_mask, record.frame_rate_hz, record.subap_pitch_m, **geometry,
     )
     print(wind_json(estimate, args.file) if args.json else format_table(estimate, args.file))
+    if args.write_aot:
+        from prex_ctrl.cli.aot_estimates import write_estimate_aot
+        out = write_estimate_aot(source, estimate, args.write_aot, args.sky_rotation_deg)
+        print(f"AOT with the estimate: {out}", file=sys.stderr)
     return 0
