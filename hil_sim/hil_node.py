@@ -61,7 +61,10 @@ class PlantRun:
     publish_ns : ndarray, shape (n_frames,)
         Wall-clock time (``time.time_ns``) each AO frame set was published.
     setpoint_arrival_ns : ndarray, shape (n_frames, n_lines)
-        Wall-clock time the node received the answer to each frame (0 if none), ns.
+        Wall-clock time the node's poll returned with the answer to each frame (0 if none), ns.
+        Coarse: taken after the whole poll (~0.1 ms after receipt) and booked by counting, so
+        in real time a late answer can land on the next frame; ``benchmarks/bench_links.py``
+        stamps at receipt and books by sequence for the latency figures.
     late_frames : int
         Lock-step frames whose answer did not come within the timeout.
     counters : dict
