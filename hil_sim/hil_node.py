@@ -157,6 +157,8 @@ class PlantNode:
         Lock-step: longest wait for the controller's answer to one AO frame, s.
     start_timeout_s : float
         Longest wait for the controller to subscribe and to reach every delay line, s.
+    give_up_s : float
+        Lock-step: frames unanswered for this long (wall time) end the run with an error.
     rtc_options : dict, optional
         Further arguments of :class:`EmulatedRTC` (e.g. ``faults``).
     node_faults : callable, optional
@@ -165,7 +167,7 @@ class PlantNode:
     """
 
     def __init__(self, config: Config, seed: int | None = None, *, pacing: Pacing = "lockstep",
-                 answer_timeout_s: float = 2.0, start_timeout_s: float = 30.0,
+                 answer_timeout_s: float = 2.0, start_timeout_s: float = 30.0, give_up_s: float = 30.0,
                  rtc_options: dict | None = None,
                  node_faults: Callable[[Any, float], None] | None = None) -> None:
         if pacing not in ("lockstep", "realtime"):
@@ -173,6 +175,7 @@ class PlantNode:
         self.config = config
         self.pacing = pacing
         self.answer_timeout_s = float(answer_timeout_s)
+        self.give_up_s = float(give_up_s)
         self.start_timeout_s = float(start_timeout_s)
         self.node_faults = node_faults
         self.plant = HILPlant(config, seed=seed)
@@ -234,6 +237,7 @@ class PlantNode:
         names = plant.names
         n_frames = 0
         late = 0
+        unanswered_since: float | None = None
         ticks_per_s = int(round(cfg.simulation.clock_rate_hz))
         dt = plant.dt_s
         self.wait_for_controller()
@@ -264,8 +268,17 @@ class PlantNode:
                 frame_time[n_frames] = step.time_s
                 frame_true[n_frames] = step.true_opd_m
                 if self.pacing == "lockstep":
-                    if not self._await_answer(heard, arrival_ns[n_frames]):
+                    if self._await_answer(heard, arrival_ns[n_frames]):
+                        unanswered_since = None
+                    else:
                         late += 1
+                        unanswered_since = unanswered_since or time.monotonic()
+                        if time.monotonic() - unanswered_since > self.give_up_s:
+                            # A controller that stopped answering (safe state, crash) would
+                            # otherwise make the run crawl at one frame per timeout.
+                            raise RuntimeError(
+                                f"lock-step: no answer from the controller for {self.give_up_s} s "
+                                f"(up to AO frame {step.ao_frames[0].counter}, {late} frames late)")
                 else:
                     pending = (heard, arrival_ns[n_frames])
                 n_frames += 1

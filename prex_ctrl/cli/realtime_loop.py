@@ -113,8 +113,12 @@ class ControllerNode:
         options = dict(pipeline_options or {})
         options["wind_options"] = {**wind_fit_inputs(ref.subap_mask, tel.diameter_m, tel.central_obstruction_m),
                                    **options.get("wind_options", {})}
-        self.pipeline = PrexPipeline(len(self.names), ref.interaction_matrix, ref.subap_mask,
-                                     ref.loop_delay_frames, self.frame_rate_hz, ref.subap_pitch_m, **options)
+        def pipeline() -> PrexPipeline:
+            return PrexPipeline(len(self.names), ref.interaction_matrix, ref.subap_mask,
+                                ref.loop_delay_frames, self.frame_rate_hz, ref.subap_pitch_m, **options)
+
+        _warm_up(pipeline(), ref.subap_mask, ref.interaction_matrix.shape[1])  # compile now, not mid-loop
+        self.pipeline = pipeline()
         self.mode = mode
         self.controller = make_controller(config, mode, woofer_gain, crossover_hz, **(controller_options or {}))
         dl = config.delay_line
@@ -308,6 +312,24 @@ class ControllerNode:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _warm_up(pipeline: PrexPipeline, subap_mask: np.ndarray, n_commands: int) -> None:
+    """Run a throwaway pipeline to its first wind fit on a synthetic moving field.
+
+    numba compiles the covariance and fit kernels on their first call (seconds on a cold
+    cache); inside the loop that would stall one frame for that long.
+    """
+    mask = np.asarray(subap_mask, dtype=bool)
+    n = mask.shape[0]
+    rng = np.random.default_rng(0)
+    field = rng.standard_normal((2, n, 4 * n))
+    commands = np.zeros((pipeline.n_telescopes, n_commands))
+    for k in range(pipeline.window_frames + 1):
+        shift = k // 25  # one subaperture per 25 frames: a peak the fit can find
+        frame = np.where(mask, field[:, :, shift:shift + n] if shift + n <= 4 * n else field[:, :, -n:], np.nan)
+        pipeline.on_frames(np.broadcast_to(frame, (pipeline.n_telescopes, 2, n, n)), commands,
+                           k * pipeline.dt)
 
 
 def _finite_or_none(value: float) -> float | None:
