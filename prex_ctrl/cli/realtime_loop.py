@@ -19,8 +19,9 @@ Policy, per event:
   are refused until a fault reset;
 - on close the actuator is left holding (or safe after a fault).
 
-Time inside the controller is ``frame_counter / frame_rate`` (the counter is
-authoritative, DESIGN.md), so a lock-stepped HIL run is the in-process run of the same seed.
+Time inside the controller, the actuator backend's clock included, is
+``frame_counter / frame_rate`` (the counter is authoritative, DESIGN.md), so a lock-stepped HIL
+run is the in-process run of the same seed.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from dataclasses import dataclass, field
 from itertools import combinations
 
 import numpy as np
+from scipy.ndimage import gaussian_filter
 
 from prex_ctrl.cli.closed_loop import make_controller
 from prex_ctrl.config import Config
@@ -209,7 +211,10 @@ class ControllerNode:
             sp = self.controller.on_ao_frame(out.pistons, quality=out.quality, wind_state=out.wind_state, now_s=t)
         else:
             sp = self.controller.on_ao_frame(None)
-        self.actuator.send(sp, now_s=time.monotonic())
+        # The actuator's clock (heartbeats, silent-line timeout) is the frame clock too: a
+        # lock-stepped plant's node reports on simulated time, and a telemetry stall (no
+        # frames, lines holding) must not read as a silent actuator.
+        self.actuator.send(sp, now_s=t)
         self.last_counter = frames.frame_counter
         self._last_setpoints = np.asarray(sp, dtype=float)
         self._last_pistons = np.asarray(out.pistons, dtype=float)
@@ -323,7 +328,8 @@ def _warm_up(pipeline: PrexPipeline, subap_mask: np.ndarray, n_commands: int) ->
     mask = np.asarray(subap_mask, dtype=bool)
     n = mask.shape[0]
     rng = np.random.default_rng(0)
-    field = rng.standard_normal((2, n, 4 * n))
+    # A smooth field (a few subapertures across), so the fit finds a Gaussian-like peak.
+    field = gaussian_filter(rng.standard_normal((2, 3 * n, 4 * n)), sigma=(0, 1.5, 1.5))[:, n:2 * n, :]
     commands = np.zeros((pipeline.n_telescopes, n_commands))
     for k in range(pipeline.window_frames + 1):
         shift = k // 25  # one subaperture per 25 frames: a peak the fit can find
