@@ -62,8 +62,8 @@ class ControllerNode:
     Parameters
     ----------
     config : Config
-        Telescope names (``array.telescopes``), telescope geometry (for the fully lit
-        subapertures), delay lines and links.
+        Telescope names (``array.telescopes``), telescope geometry (the subapertures' lit-area
+        centroids), delay lines and links.
     mode : {"open", "woofer", "prex+woofer"}
         Controller mode.
     woofer_gain : float
@@ -99,7 +99,13 @@ class ControllerNode:
             context=self.context, stall_timeout_s=links.stall_timeout_s,
             request_timeout_s=links.request_timeout_s, request_retries=links.request_retries,
             fringe_endpoint=links.fringe_endpoint)
-        static = [self.rtc.fetch_static(name) for name in self.names]
+        try:
+            static = [self.rtc.fetch_static(name) for name in self.names]
+        except BaseException:  # no RTC (yet): release the sockets before the caller retries
+            self.rtc.close()
+            if self._own_context:
+                self.context.term()
+            raise
         ref = static[0]
         for name, s in zip(self.names[1:], static[1:]):
             if not (np.array_equal(s.subap_mask, ref.subap_mask) and np.array_equal(s.interaction_matrix,
@@ -115,6 +121,7 @@ class ControllerNode:
         options = dict(pipeline_options or {})
         options["wind_options"] = {**wind_fit_inputs(ref.subap_mask, tel.diameter_m, tel.central_obstruction_m),
                                    **options.get("wind_options", {})}
+
         def pipeline() -> PrexPipeline:
             return PrexPipeline(len(self.names), ref.interaction_matrix, ref.subap_mask,
                                 ref.loop_delay_frames, self.frame_rate_hz, ref.subap_pitch_m, **options)
