@@ -36,7 +36,10 @@ def register(commands: argparse._SubParsersAction) -> None:
             "fringe-tracker woofer alone, and P-REx feed-forward plus the woofer. The woofer is tuned "
             "with python-control on the open-loop spectra. Prints the residual OPD rms per baseline "
             "and the time within lambda/4 at 2.2 um. Without --config it runs the embedded "
-            "vlti_gravity preset with the bright (1 kHz) and the faint (100 Hz) fringe tracker."
+            "vlti_gravity preset with the bright (1 kHz) and the faint (100 Hz) fringe tracker. "
+            "The plant (with an emulated AO RTC and delay-line node) runs in its own process and "
+            "meets the production controller only on the real-time links, lock-stepped, so the "
+            "figures are those of the in-process loop of the same seed (--links in-process)."
         ),
     )
     parser.add_argument("--config", help="preset name or TOML file (default: bright and faint vlti_gravity)")
