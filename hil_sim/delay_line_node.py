@@ -34,6 +34,11 @@ _EVENT_BITS = (DelayLineFault.STROKE_LIMIT | DelayLineFault.SLEW_LIMIT | DelayLi
 _DRAIN_LIMIT = 4096
 
 
+#: Sequences at most this far behind the last accepted one are duplicates or reorders (not
+#: applied); farther back is read as a gap that wrapped the counter (docs/protocol.md, section 3).
+REORDER_WINDOW = 16
+
+
 @dataclass(frozen=True)
 class NodeStatus:
     """The values of one status frame.
@@ -165,7 +170,9 @@ class DelayLineNode:
         sequence = int(sequence) % self.sequence_modulus
         if self._sequence is not None:
             behind = (self._sequence - sequence) % self.sequence_modulus
-            if behind < self.sequence_modulus // 2:  # duplicate (0) or reordered: never re-apply
+            # Duplicate (0) or reordered (a few behind): never re-apply. Farther back is a gap
+            # that wrapped the counter (8 bits on CAN): apply it, or the line locks out.
+            if behind <= REORDER_WINDOW:
                 self._events |= DelayLineFault.SEQUENCE
                 self.counts["stale"] += 1
                 return

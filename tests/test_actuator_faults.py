@@ -246,6 +246,17 @@ def test_sequence_gap_duplicate_and_reorder_raise_f_sequence():
     assert node.status().faults & DelayLineFault.SEQUENCE
 
 
+def test_a_long_loss_on_the_8_bit_counter_is_a_gap_not_a_lock_out():
+    """200 lost CAN frames wrap the 8-bit sequence: the next setpoint must still apply."""
+    node = DelayLineNode(0, stroke_m=1e-3, sequence_modulus=256)
+    node.on_setpoint(10, 100, Command.TRACK, 0.0)
+    node.on_setpoint((10 + 201) % 256, 200, Command.TRACK, 0.001)  # 200 frames lost
+    assert node.last_setpoint_nm == 200 and node.counts["stale"] == 0
+    assert node.status().faults & DelayLineFault.SEQUENCE
+    node.on_setpoint((211 - 16) % 256, 999, Command.TRACK, 0.002)  # 16 behind: a reorder
+    assert node.last_setpoint_nm == 200 and node.counts["stale"] == 1
+
+
 def test_a_lost_frame_on_the_bus_shows_as_f_sequence_at_the_backend():
     act, node, cbus, nbus = can_pair(node_faults={"drop_rate": 0.5})
     try:

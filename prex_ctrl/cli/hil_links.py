@@ -185,7 +185,11 @@ def run_over_links(
                 plant.terminate()
         wall = time.perf_counter() - t_wall
         if plant.exitcode != 0 or not Path(result_path).is_file():
-            raise RuntimeError(f"the plant process failed (exit code {plant.exitcode}); see its traceback above")
+            state = "" if node is None else (
+                f"; the controller: {node.verdict()}, actuator {node.actuator.state}, "
+                f"alarms {node.actuator.alarms[:3]}, counters {node.actuator.counters()}")
+            raise RuntimeError(f"the plant process failed (exit code {plant.exitcode}); "
+                               f"see its traceback above{state}")
         truth = PlantRun.load(result_path)
 
     settle = _settle_default(node.pipeline, fade) if settle_s is None else float(settle_s)

@@ -170,9 +170,13 @@ class ControllerNode:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             self.actuator.hold("start-up")
-            self.actuator.poll_status(timeout_s=0.02)
-            if self.actuator.in_sync():  # every line echoed the last command: both directions are up
-                return
+            # Wait for this hold's echo before sending another: a node that is busy (a plant
+            # compiling its kernels) must not be flooded, nor the echo chased for ever.
+            resend = min(deadline, time.monotonic() + 0.25)
+            while time.monotonic() < resend:
+                self.actuator.poll_status(timeout_s=0.01)
+                if self.actuator.in_sync():  # every line echoed the last command: both ways are up
+                    return
         raise TimeoutError(f"delay lines {self.actuator.lines} did not answer within {timeout_s} s "
                            f"(links.actuator = {self.config.links.actuator!r})")
 
