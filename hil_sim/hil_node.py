@@ -234,7 +234,6 @@ class PlantNode:
         arrival_ns = np.zeros((n_frames_max, n_lines), dtype=np.int64)
         ft_t: list[float] = []
         ft_m: list[np.ndarray] = []
-        names = plant.names
         n_frames = 0
         late = 0
         unanswered_since: float | None = None
@@ -256,14 +255,12 @@ class PlantNode:
             # The node reports the metrology readback of this tick in its next status.
             self.node.positions_m = step.delay_line_readback_m
             for m in step.fringe_measurements:
-                self.rtc.publish_fringe(m.index, round(m.available_s * 1e9), m.opd_m)
                 ft_t.append(m.time_s)
                 ft_m.append(m.opd_m)
+            heard = self.node.setpoints_received() if step.ao_frames else None
+            # Timestamps are the plant's clock (simulated exposure times, ns).
+            self.rtc.publish_step(step)
             if step.ao_frames:
-                heard = self.node.setpoints_received()
-                for frame in step.ao_frames:
-                    self.rtc.publish_frame(frame.telescope, frame.counter, _frame_timestamp_ns(frame.time_s),
-                                           frame.residual_slopes, frame.commands)
                 publish_ns[n_frames] = time.time_ns()
                 frame_time[n_frames] = step.time_s
                 frame_true[n_frames] = step.true_opd_m
@@ -361,11 +358,6 @@ def _mark_arrivals(node, heard_before: np.ndarray, arrival_row: np.ndarray) -> b
     new = (heard > heard_before) & (arrival_row == 0)
     arrival_row[new] = now
     return bool(np.all(heard > heard_before))
-
-
-def _frame_timestamp_ns(time_s: float) -> int:
-    """Wire timestamp of an AO frame: the simulated exposure time, ns (the plant's clock)."""
-    return int(round(time_s * 1e9))
 
 
 def plant_process_main(config: Config, seconds: float, result_path: str, seed: int | None = None,

@@ -239,17 +239,19 @@ class EmulatedRTC:
 
         AO frames carry ``epoch_ns + time_s`` as their timestamp; FT measurements the end of
         their exposure, ``available_s - latency_s`` (needs an emulator from `from_plant`).
+        FT measurements go first, as the in-process loop hands them to the controller: on one
+        socket the order holds, so the woofer sees a tick's measurement before its AO frame.
         """
-        for frame in step.ao_frames:
-            self.publish_frame(
-                frame.telescope, frame.counter, epoch_ns + round(frame.time_s * 1e9),
-                frame.residual_slopes, frame.commands, now_s=frame.time_s,
-            )
         if step.fringe_measurements and self._ft_latency_s is None:
             raise RuntimeError("publish_step needs the FT latency: build the emulator with from_plant")
         for m in step.fringe_measurements:
             end_s = m.available_s - self._ft_latency_s
             self.publish_fringe(m.index, epoch_ns + round(end_s * 1e9), m.opd_m, now_s=step.time_s)
+        for frame in step.ao_frames:
+            self.publish_frame(
+                frame.telescope, frame.counter, epoch_ns + round(frame.time_s * 1e9),
+                frame.residual_slopes, frame.commands, now_s=frame.time_s,
+            )
         return len(step.ao_frames) + len(step.fringe_measurements)
 
     def flush(self) -> None:
