@@ -32,6 +32,7 @@ import numpy as np
 from scipy import signal
 
 from hil_sim.plant import HILPlant, PlantStep
+from hil_sim.recorder import TelemetryRecorder
 from prex_ctrl.config import Config
 from prex_ctrl.loop_tuning import TuningResult, tune, woofer_loop
 from prex_ctrl.prex_pipeline import PrexPipeline
@@ -295,6 +296,7 @@ def run_closed_loop(
     pipeline_options: dict | None = None,
     controller_options: dict | None = None,
     step_observer: Callable[[PlantStep], None] | None = None,
+    record_dir: str | None = None,
 ) -> ClosedLoopResult:
     """Run the plant with P-REx and the two-stage controller in process.
 
@@ -322,7 +324,9 @@ def run_closed_loop(
         Further arguments of :class:`PrexPipeline` and :class:`TwoStageController`.
     step_observer : callable, optional
         Called with every :class:`hil_sim.plant.PlantStep` (e.g. a
-        :class:`hil_sim.recorder.TelemetryRecorder`'s ``add``, to record the run's telemetry).
+        :class:`hil_sim.recorder.TelemetryRecorder`'s ``add``).
+    record_dir : str, optional
+        Write the run's telemetry there (NPZ per telescope), as :func:`run_over_links` does.
 
     Returns
     -------
@@ -344,6 +348,7 @@ def run_closed_loop(
     commanded_crossover = crossover_hz if mode == "prex+woofer" else math.nan
 
     plant = HILPlant(config, seed=seed)
+    recorder = None if record_dir is None else TelemetryRecorder(plant)
     pipeline = make_pipeline(plant, **(pipeline_options or {}))
     ctrl = make_controller(config, mode, woofer_gain, crossover_hz, **controller_options)
     loop = woofer_loop("integrator", woofer_gain, config.fringe_tracker.rate_hz, chain_latency_s(config))
@@ -377,6 +382,8 @@ def run_closed_loop(
         setpoints = None
         if step_observer is not None:
             step_observer(step)
+        if recorder is not None:
+            recorder.add(step)
         for m in step.fringe_measurements:
             ctrl.on_fringe_measurement(m.opd_m)
             ft_t.append(m.time_s)
@@ -406,6 +413,8 @@ def run_closed_loop(
         if progress is not None and (tick + 1) % ticks_per_s == 0:
             progress((tick + 1) / config.simulation.clock_rate_hz)
     wall = time.perf_counter() - t_wall
+    if recorder is not None:
+        recorder.write(record_dir, formats=("npz",), overwrite=True)
 
     rms, within = residual_statistics(tick_time, residual, settle, mode)
     return ClosedLoopResult(

@@ -119,27 +119,14 @@ def _slug(label: str) -> str:
 def _runner(links: str, actuator: str, record_dir: Path | None):
     """One mode's run for ``--links``; the open-loop run records its telemetry to ``record_dir``."""
     if links == "in-process":
-        from prex_ctrl.cli.closed_loop import run_closed_loop
+        from prex_ctrl.cli.closed_loop import run_closed_loop as run
+        transport = {}
+    else:
+        from prex_ctrl.cli.hil_links import run_over_links as run
+        transport = {"transport": links, "actuator": actuator}
 
-        if record_dir is None:
-            return run_closed_loop
+    def one_mode(config, mode, *args, step_observer=None, **kwargs):
+        record = str(record_dir) if (record_dir is not None and mode == "open") else None
+        return run(config, mode, *args, record_dir=record, **transport, **kwargs)
 
-        def in_process(config, mode, *args, step_observer=None, **kwargs):
-            if mode != "open":
-                return run_closed_loop(config, mode, *args, **kwargs)
-            from hil_sim.plant import HILPlant
-            from hil_sim.recorder import TelemetryRecorder
-            recorder = TelemetryRecorder(HILPlant(config, seed=kwargs.get("seed")))
-            result = run_closed_loop(config, mode, *args, step_observer=recorder.add, **kwargs)
-            recorder.write(record_dir, formats=("npz",), overwrite=True)
-            return result
-
-        return in_process
-    from prex_ctrl.cli.hil_links import run_over_links
-
-    def over_links(config, mode, *args, step_observer=None, **kwargs):
-        return run_over_links(config, mode, *args, transport=links, actuator=actuator,
-                              record_dir=str(record_dir) if (record_dir is not None and mode == "open") else None,
-                              **kwargs)
-
-    return over_links
+    return one_mode
