@@ -37,6 +37,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from prex_ctrl.cli.closed_loop import make_controller
+from prex_ctrl.cli.wind_command import json_safe
 from prex_ctrl.config import Config
 from prex_ctrl.pol_slopes import slopes_to_m_per_m
 from prex_ctrl.prex_pipeline import PrexPipeline
@@ -282,7 +283,7 @@ class ControllerNode:
         wind = {}
         for name, est in zip(self.names, self.pipeline.estimates):
             if est is not None:
-                wind[name] = {key: _finite_or_none(getattr(est, key)) for key in (
+                wind[name] = {key: float(getattr(est, key)) for key in (
                     "speed_m_s", "direction_deg", "vx_m_s", "vy_m_s", "speed_err_m_s", "direction_err_deg")}
                 wind[name]["quality"] = est.quality
         setpoints, pistons = self._last_setpoints, self._last_pistons
@@ -298,13 +299,13 @@ class ControllerNode:
             "commands_m": {str(line): float(v) for line, v in zip(self.actuator.lines, setpoints)},
             "counters": {"rtc": self.rtc.counters(), "actuator": self.actuator.counters(),
                          "freezes": self.freezes, "alarms": list(self.actuator.alarms),
-                         "controller": _jsonable(self.controller.counters)},
+                         "controller": self.controller.counters},
         }
 
     def _publish_status(self) -> None:
         import zmq
         try:
-            self.status_socket.send_multipart([b"status", json.dumps(self.status(), default=_jsonable).encode()],
+            self.status_socket.send_multipart([b"status", json.dumps(json_safe(self.status())).encode()],
                                               flags=zmq.NOBLOCK)
         except zmq.Again:  # a slow display must never stall the loop
             pass
@@ -347,18 +348,3 @@ def _warm_up(pipeline: PrexPipeline, subap_mask: np.ndarray, n_commands: int) ->
         frame = np.where(mask, field[:, :, shift:shift + n] if shift + n <= 4 * n else field[:, :, -n:], np.nan)
         pipeline.on_frames(np.broadcast_to(frame, (pipeline.n_telescopes, 2, n, n)), commands,
                            k * pipeline.dt)
-
-
-def _finite_or_none(value: float) -> float | None:
-    value = float(value)
-    return value if np.isfinite(value) else None
-
-
-def _jsonable(value):
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    return value

@@ -47,6 +47,7 @@ def _summary(status: dict) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from prex_ctrl.cli.realtime_loop import ControllerNode
+    from prex_ctrl.cli.wind_command import json_safe
 
     overrides = {} if args.mode is None else {"controller.mode": args.mode}
     config = load_config(args.config, overrides=overrides)
@@ -74,11 +75,11 @@ def run(args: argparse.Namespace) -> int:
                 node.run(duration_s=0.2)
                 now = time.monotonic()
                 if now >= next_line:
-                    print(_summary(node.status()), file=sys.stderr, flush=True)
+                    print(_summary(json_safe(node.status())), file=sys.stderr, flush=True)
                     next_line = now + 1.0
                 if args.seconds is not None and now - start >= args.seconds:
                     break
-            final = node.status()
+            final = json_safe(node.status())
     finally:
         signal.signal(signal.SIGINT, previous)
     if args.json:

@@ -58,9 +58,11 @@ def pol_slopes_of(record) -> np.ndarray:
 
 
 def json_safe(value: Any) -> Any:
-    """NaN and inf become null: JSON has no such numbers."""
+    """NaN and inf become null (JSON has no such numbers); numpy scalars and arrays become Python."""
     if isinstance(value, float) and not math.isfinite(value):
         return None
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
     if isinstance(value, dict):
         return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
