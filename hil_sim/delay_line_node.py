@@ -6,16 +6,19 @@ watchdog on the controller's traffic, holds or goes to its safe state on command
 reports status with the fault bits of ``docs/protocol.md`` section 5. `DelayLineNode` is
 that logic for one line on the node's clock (every call takes ``now_s``), so lock-stepped
 simulations are deterministic. `DelayLineNodeGroup` runs several of them behind one link;
-the CAN and ZeroMQ emulators implement its transport hooks.
+the CAN and ZeroMQ emulators implement its transport hooks. `CommandReceipts` is the
+group's bounded log of when each accepted command came out of the transport, for the
+plant's latency figures.
 """
 
 from __future__ import annotations
 
 import abc
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -23,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 from drivers.actuator_can_frames import Command, ControllerState, DelayLineFault
 from drivers.actuators.base import MessageLedger
 
-__all__ = ["DelayLineNode", "DelayLineNodeGroup", "NodeStatus"]
+__all__ = ["NO_TIMESTAMP", "CommandReceipts", "DelayLineNode", "DelayLineNodeGroup", "NodeStatus", "ReceiptBatch"]
 
 Mode = Literal["idle", "track", "hold", "safe"]
 
@@ -151,7 +154,7 @@ class DelayLineNode:
 
     # ------------------------------------------------------------------ inputs
 
-    def on_setpoint(self, sequence: int, setpoint_nm: int, command: Command, now_s: float) -> None:
+    def on_setpoint(self, sequence: int, setpoint_nm: int, command: Command, now_s: float) -> bool:
         """A valid setpoint frame arrived.
 
         Parameters
@@ -164,6 +167,12 @@ class DelayLineNode:
             Track, hold or safe.
         now_s : float
             Node time, s.
+
+        Returns
+        -------
+        bool
+            True if the frame was accepted (it consumed its sequence number, whatever its
+            effect); False for a duplicate or reordered one.
         """
         self._now_s = float(now_s)
         self._feed_watchdog()
@@ -175,7 +184,7 @@ class DelayLineNode:
             if behind <= REORDER_WINDOW:
                 self._events |= DelayLineFault.SEQUENCE
                 self.counts["stale"] += 1
-                return
+                return False
             if sequence != (self._sequence + 1) % self.sequence_modulus:
                 self._events |= DelayLineFault.SEQUENCE  # gap: frames were lost, apply this one
         self._sequence = sequence
@@ -197,6 +206,7 @@ class DelayLineNode:
             self.last_setpoint_nm = int(setpoint_nm)
             self._track(int(setpoint_nm) * 1e-9)
             self.counts["applied"] += 1
+        return True
 
     def on_heartbeat(self, counter: int, state: ControllerState, now_s: float) -> None:
         """A valid heartbeat arrived: feeds the watchdog; hold or shutdown makes the node hold."""
@@ -323,6 +333,103 @@ class DelayLineNode:
         self.mode = "track"
 
 
+#: `CommandReceipts.timestamp_ns` of a command whose transport carries no timestamp (CAN).
+NO_TIMESTAMP = -1
+
+
+class ReceiptBatch(NamedTuple):
+    """Receipts drained from a `CommandReceipts`, oldest first (arrays of one length).
+
+    Attributes
+    ----------
+    row : ndarray of int64
+        Index of the command's line in the group's `DelayLineNodeGroup.lines`.
+    sequence : ndarray of int64
+        Its sequence number as received (modulo the link's `sequence_modulus`).
+    command : ndarray of int64
+        Its command code (`Command`: 0 track, 1 hold, 2 safe).
+    timestamp_ns : ndarray of int64
+        Its own ``timestamp_ns`` field (the controller's clock, ns), or `NO_TIMESTAMP`.
+    received_ns : ndarray of int64
+        ``time.time_ns()`` as the transport returned it, before decoding, ns.
+    """
+
+    row: NDArray[np.int64]
+    sequence: NDArray[np.int64]
+    command: NDArray[np.int64]
+    timestamp_ns: NDArray[np.int64]
+    received_ns: NDArray[np.int64]
+
+    def __len__(self) -> int:
+        return int(self.row.size)
+
+
+def _empty_batch() -> ReceiptBatch:
+    fields = np.zeros((5, 0), dtype=np.int64)
+    fields.flags.writeable = False
+    return ReceiptBatch(*fields)
+
+
+_NO_RECEIPTS = _empty_batch()
+
+
+class CommandReceipts:
+    """Bounded log of the accepted commands: when each came out of the transport.
+
+    Written once per accepted command (five stores into preallocated arrays, no
+    allocation) and emptied by `drain`, which its reader (the plant, once per poll) calls
+    often enough that the log never fills. When it is full, further receipts are not kept
+    and are counted in `dropped`: memory stays ``capacity`` x 40 bytes however long the run.
+
+    Parameters
+    ----------
+    capacity : int, default 4096
+        Receipts held between two drains.
+
+    Attributes
+    ----------
+    recorded : int
+        Receipts written since construction (kept or dropped).
+    dropped : int
+        Receipts not kept because the log was full.
+    """
+
+    def __init__(self, capacity: int = 4096) -> None:
+        if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)) or capacity < 1:
+            raise ValueError(f"receipt capacity must be an integer >= 1, got {capacity!r}")
+        self.capacity = int(capacity)
+        self._data = np.zeros((5, self.capacity), dtype=np.int64)  # the ReceiptBatch fields, in order
+        self._n = 0
+        self.recorded = 0
+        self.dropped = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def record(self, row: int, sequence: int, command: int, timestamp_ns: int, received_ns: int) -> None:
+        """Log one accepted command (see `ReceiptBatch` for the fields)."""
+        self.recorded += 1
+        n = self._n
+        if n == self.capacity:
+            self.dropped += 1
+            return
+        data = self._data
+        data[0, n] = row
+        data[1, n] = sequence
+        data[2, n] = command
+        data[3, n] = timestamp_ns
+        data[4, n] = received_ns
+        self._n = n + 1
+
+    def drain(self) -> ReceiptBatch:
+        """The receipts logged since the last drain, oldest first (copies); empties the log."""
+        n = self._n
+        if n == 0:
+            return _NO_RECEIPTS  # the plant drains after every poll: most find nothing
+        self._n = 0
+        return ReceiptBatch(*self._data[:, :n].copy())
+
+
 class DelayLineNodeGroup(abc.ABC):
     """Several `DelayLineNode` behind one link: the shared part of the emulated nodes.
 
@@ -335,6 +442,8 @@ class DelayLineNodeGroup(abc.ABC):
         Delay-line indices served.
     sequence_modulus : int
         Modulus of the link's sequence numbers (256 on CAN, 2**32 on ZeroMQ).
+    receipt_capacity : int, default 4096
+        Size of `receipts`: accepted commands logged between two drains.
     **node_options
         Keywords of `DelayLineNode` (``stroke_m``, ``watchdog_s``, ...).
 
@@ -342,6 +451,11 @@ class DelayLineNodeGroup(abc.ABC):
     ----------
     nodes : dict of int to DelayLineNode
         The node logic per line.
+    receipts : CommandReceipts
+        Every accepted command (track, hold, safe) with its sequence, its own timestamp
+        and the wall-clock time `poll` got it from the transport. Taken only when the
+        owner calls `poll`: a command that waited in the transport's queue meanwhile is
+        stamped when it is read. Nobody drains it but its reader (the plant).
     ledger : MessageLedger
         Received frames: ``received == used + sum(dropped by reason)``.
     silent : bool
@@ -351,13 +465,18 @@ class DelayLineNodeGroup(abc.ABC):
         Status frames sent.
     """
 
-    def __init__(self, lines: Sequence[int], *, sequence_modulus: int, **node_options: Any) -> None:
+    def __init__(self, lines: Sequence[int], *, sequence_modulus: int, receipt_capacity: int = 4096,
+                 **node_options: Any) -> None:
         self.lines = tuple(int(line) for line in lines)
         if not self.lines or len(set(self.lines)) != len(self.lines):
             raise ValueError(f"lines must be distinct delay-line indices, got {lines!r}")
+        self.sequence_modulus = int(sequence_modulus)
         self.nodes = {
             line: DelayLineNode(line, sequence_modulus=sequence_modulus, **node_options) for line in self.lines
         }
+        self._row = {line: i for i, line in enumerate(self.lines)}
+        self.receipts = CommandReceipts(receipt_capacity)
+        self._received_ns = 0  # when the frame being dispatched left the transport
         self.ledger = MessageLedger()
         self.silent = False
         self.status_sent = 0
@@ -404,6 +523,8 @@ class DelayLineNodeGroup(abc.ABC):
             raw = self._receive(wait)
             if raw is None:
                 break
+            # Stamped before decoding: the figure is the link's, not the decoder's.
+            self._received_ns = time.time_ns()
             wait = 0.0
             received += 1
             self._dispatch(raw, now_s)
@@ -415,6 +536,17 @@ class DelayLineNodeGroup(abc.ABC):
                 else:
                     self.send_errors += 1
         return received
+
+    def _apply_command(self, node: DelayLineNode, sequence: int, setpoint_nm: int, command: Command,
+                       timestamp_ns: int, now_s: float) -> None:
+        """Hand one decoded command to its node; log its receipt if the node accepted it.
+
+        For the `_dispatch` hooks. ``timestamp_ns`` is the command's own (`NO_TIMESTAMP`
+        when the transport carries none).
+        """
+        if node.on_setpoint(sequence, setpoint_nm, command, now_s):
+            self.receipts.record(self._row[node.line], node.sequence, int(command), timestamp_ns,
+                                 self._received_ns)
 
     def setpoints_received(self) -> NDArray[np.int64]:
         """Track commands accepted per line (new sequence numbers), in `lines` order.
@@ -438,6 +570,7 @@ class DelayLineNodeGroup(abc.ABC):
             "ledger": self.ledger.as_dict(),
             "status_sent": self.status_sent,
             "send_errors": self.send_errors,
+            "receipts": {"recorded": self.receipts.recorded, "dropped (log full)": self.receipts.dropped},
             "lines": {str(line): {**self.nodes[line].counts, "mode": self.nodes[line].mode,
                                   "faults": int(self.nodes[line].faults)} for line in self.lines},
         }

@@ -16,7 +16,7 @@ import can
 
 from drivers.actuator_can_frames import SetpointCodec
 from drivers.wire_error import WireError
-from hil_sim.delay_line_node import DelayLineNodeGroup, NodeStatus
+from hil_sim.delay_line_node import NO_TIMESTAMP, DelayLineNodeGroup, NodeStatus
 
 __all__ = ["CanDelayLineNode"]
 
@@ -46,7 +46,8 @@ class CanDelayLineNode(DelayLineNodeGroup):
     Bad frames are counted in `ledger` by the CAN drop reasons of docs/protocol.md
     section 5 and raise ``F_Checksum`` at the line their identifier names (every line
     for an identifier that names none); error frames raise ``F_BusError``. Frames of other
-    functions or lines are filtered out by the bus's acceptance filters.
+    functions or lines are filtered out by the bus's acceptance filters. The group's
+    `receipts` carry `NO_TIMESTAMP` as the command's own time: a CAN setpoint has none.
     """
 
     def __init__(
@@ -104,7 +105,9 @@ class CanDelayLineNode(DelayLineNodeGroup):
             if kind[0] == "Setpoint":
                 frame = self.codec.decode_setpoint(raw.arbitration_id, raw.data)
                 self.ledger.use()
-                self.nodes[frame.line].on_setpoint(frame.sequence, frame.setpoint_nm, frame.command, now_s)
+                # A CAN setpoint carries no timestamp (8 bytes: setpoint, sequence, command, CRC).
+                self._apply_command(self.nodes[frame.line], frame.sequence, frame.setpoint_nm, frame.command,
+                                    NO_TIMESTAMP, now_s)
             elif kind[0] == "Heartbeat":
                 beat = self.codec.decode_heartbeat(raw.arbitration_id, raw.data)
                 self.ledger.use()

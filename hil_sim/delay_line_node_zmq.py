@@ -117,7 +117,7 @@ class ZmqDelayLineNode(DelayLineNodeGroup):
             self.ledger.drop("other line")
             return
         self.ledger.use()
-        node.on_setpoint(msg.sequence, msg.setpoint_nm, msg.command, now_s)
+        self._apply_command(node, msg.sequence, msg.setpoint_nm, msg.command, msg.timestamp_ns, now_s)
 
     def _send_status(self, status: NodeStatus, now_s: float) -> bool:
         parts = encode_status(
