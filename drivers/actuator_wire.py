@@ -36,6 +36,7 @@ __all__ = [
     "decode_command",
     "encode_status",
     "decode_status",
+    "decode_status_fields",
 ]
 
 COMMAND_MAGIC = b"PRXA"
@@ -47,9 +48,17 @@ MAX_LINE = 7
 _COMMAND = struct.Struct("<4sHHIqqB")  # magic, version, line, sequence, t_ns, setpoint_nm, command
 _STATUS = struct.Struct("<4sHHIqqH")  # magic, version, line, sequence, t_ns, position_nm, faults
 _VERSION_AT = struct.Struct("<H")
+_VERSION_BYTES = _VERSION_AT.pack(VERSION)
 _PARTS = 2
 _FAULT_BITS = 0xFF  # bits 8-15 of `faults` are reserved: sent as 0, ignored on receipt
 _INT64 = (-(2**63), 2**63 - 1)
+#: Fault bits 0-7 -> DelayLineFault: a lookup instead of an enum call per status.
+_FAULTS = tuple(DelayLineFault(bits) for bits in range(_FAULT_BITS + 1))
+_COMMAND_TOPICS = tuple(b"dl/%d" % line for line in range(MAX_LINE + 1))
+_STATUS_TOPICS = tuple(b"dls/%d" % line for line in range(MAX_LINE + 1))
+# Topic -> line, for the decoders' fast path: exactly the spellings the topic check accepts.
+_LINE_OF_TOPIC = {b"dl/": {t: i for i, t in enumerate(_COMMAND_TOPICS)},
+                  b"dls/": {t: i for i, t in enumerate(_STATUS_TOPICS)}}
 
 
 @dataclass(frozen=True)
@@ -161,6 +170,16 @@ def encode_command(
     ValueError
         For a value the layout cannot carry (never wrapped or truncated).
     """
+    # Fast path for what the actuator backend passes (plain ints and a Command member):
+    # struct refuses any field outside its range (uint32, int64), the same bounds as the
+    # checks below, which then run to name the field.
+    if (type(line) is int and type(sequence) is int and type(timestamp_ns) is int
+            and type(setpoint_nm) is int and type(command) is Command and 0 <= line <= MAX_LINE):
+        try:
+            return [_COMMAND_TOPICS[line], _COMMAND.pack(
+                COMMAND_MAGIC, VERSION, line, sequence, timestamp_ns, setpoint_nm, command)]
+        except struct.error:
+            pass
     line = _check_line(line)
     sequence = _check_int(sequence, "sequence", 0, 2**32 - 1)
     timestamp_ns = _check_int(timestamp_ns, "timestamp_ns", *_INT64)
@@ -201,6 +220,15 @@ def encode_status(
     ValueError
         For a value the layout cannot carry, or fault bits outside 0-7.
     """
+    # Fast path as in `encode_command`; a DelayLineFault member's bits are checked here.
+    if (type(line) is int and type(sequence) is int and type(timestamp_ns) is int
+            and type(position_nm) is int and type(faults) is DelayLineFault
+            and 0 <= line <= MAX_LINE and 0 <= faults <= _FAULT_BITS):
+        try:
+            return [_STATUS_TOPICS[line], _STATUS.pack(
+                STATUS_MAGIC, VERSION, line, sequence, timestamp_ns, position_nm, faults)]
+        except struct.error:
+            pass
     line = _check_line(line)
     sequence = _check_int(sequence, "sequence", 0, 2**32 - 1)
     timestamp_ns = _check_int(timestamp_ns, "timestamp_ns", *_INT64)
@@ -227,6 +255,16 @@ def _as_bytes(part: Any) -> bytes:
 
 def _decode(parts: Sequence[Any], prefix: bytes, magic: bytes, layout: struct.Struct) -> tuple:
     """Checks shared by both messages, in the documented order; the unpacked payload."""
+    # Fast path: two bytes parts, a known topic, a payload of the exact size with magic and
+    # version 1, and the payload's line equal to the topic's pass every check below.
+    if type(parts) is list and len(parts) == _PARTS:
+        topic, payload = parts
+        if type(topic) is bytes and type(payload) is bytes and len(payload) == layout.size:
+            line = _LINE_OF_TOPIC[prefix].get(topic)
+            if line is not None and payload.startswith(magic) and payload[4:6] == _VERSION_BYTES:
+                fields = layout.unpack(payload)
+                if fields[2] == line:
+                    return fields
     if isinstance(parts, (bytes, bytearray, memoryview, str)) or not hasattr(parts, "__len__"):
         raise WireError("not bytes", "a multipart message is a sequence of byte buffers")
     raw = [_as_bytes(p) for p in parts]
@@ -309,9 +347,26 @@ def decode_status(parts: Sequence[Any]) -> StatusMessage:
     WireError
         On any malformed input, with its ``reason``; never any other exception.
     """
+    return StatusMessage(*decode_status_fields(parts))
+
+
+def decode_status_fields(parts: Sequence[Any]) -> tuple[int, int, int, int, DelayLineFault]:
+    """`decode_status` without the `StatusMessage`: for a receiver that builds its own record.
+
+    Returns
+    -------
+    tuple
+        ``(line, sequence, timestamp_ns, position_nm, faults)``, the fields of
+        `StatusMessage` in its order.
+
+    Raises
+    ------
+    WireError
+        On any malformed input, with its ``reason``; never any other exception.
+    """
     try:
         _, _, line, sequence, t_ns, position_nm, bits = _decode(parts, b"dls/", STATUS_MAGIC, _STATUS)
-        return StatusMessage(line, sequence, t_ns, position_nm, DelayLineFault(bits & _FAULT_BITS))
+        return line, sequence, t_ns, position_nm, _FAULTS[bits & _FAULT_BITS]
     except WireError:
         raise
     except Exception as exc:

@@ -52,6 +52,10 @@ OTHER_TOPICS = "other topics"
 FRINGE_TRACKER = "fringe tracker"
 
 _AO_PREFIX = b"ao/"
+# Plain ints: flag arithmetic on pyzmq's IntFlag constants runs in Python, per message.
+_NOBLOCK = int(zmq.NOBLOCK)
+_EVENTS = int(zmq.EVENTS)
+_POLLIN = int(zmq.POLLIN)
 
 
 class RTCLinkError(ConnectionError):
@@ -220,7 +224,7 @@ class RTCClient:
             # Drain what is queued before sleeping in poll: reading the EVENTS option costs
             # far less than a poll system call per message at 4 kHz.
             for sock in self._subs:
-                while sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+                while sock.getsockopt(_EVENTS) & _POLLIN:
                     result = self._handle(self._recv_internal(sock))
                     if result is not None:
                         return result
@@ -348,8 +352,18 @@ class RTCClient:
 
     @staticmethod
     def _recv_internal(sock: zmq.Socket) -> list[zmq.Frame]:
-        """One queued multipart message, without copying its buffers."""
-        return sock.recv_multipart(zmq.NOBLOCK, copy=False)
+        """One queued multipart message, without copying its buffers.
+
+        ``recv_multipart`` asks the socket for ``RCVMORE`` after each part; a received
+        ``zmq.Frame`` already carries it (``Frame.more``), which halves the cost. The parts of
+        a message arrive together, so none of the later ``NOBLOCK`` receives can fail.
+        """
+        frame = sock.recv(_NOBLOCK, copy=False)
+        parts = [frame]
+        while frame.more:
+            frame = sock.recv(_NOBLOCK, copy=False)
+            parts.append(frame)
+        return parts
 
     def _req_socket(self) -> zmq.Socket:
         if self._req is None:
@@ -421,19 +435,28 @@ class RTCClient:
         if last is not None and n > last + 1:
             self.gaps[name] += n - last - 1
         self._last[name] = n
-        pending = self._pending.setdefault(n, {})
+        all_pending = self._pending
+        pending = all_pending.get(n)
+        if pending is None:
+            pending = all_pending[n] = {}
         pending[name] = frame
         if len(pending) < len(self.telescopes):
-            if len(self._pending) > self.max_pending_sets:
-                self._abandon(min(self._pending))
+            if len(all_pending) > self.max_pending_sets:
+                self._abandon(min(all_pending))
             return None
-        del self._pending[n]
-        for older in [c for c in self._pending if c < n]:
-            self._abandon(older)
+        del all_pending[n]
+        if all_pending:  # usually empty: every set completes in order
+            for older in [c for c in all_pending if c < n]:
+                self._abandon(older)
         self._sets_completed += 1
         self._last_set_s = time.monotonic()
-        frames = {t: pending[t] for t in self.telescopes}
-        return FrameSet(n, frames, max(f.timestamp_ns for f in frames.values()))
+        frames = {}
+        latest_ns = None
+        for t in self.telescopes:  # configuration order, and the latest timestamp on the way
+            f = frames[t] = pending[t]
+            if latest_ns is None or f.timestamp_ns > latest_ns:
+                latest_ns = f.timestamp_ns
+        return FrameSet(n, frames, latest_ns)
 
     def _abandon(self, counter: int) -> None:
         """Drop a set that can no longer complete; its frames go to ``incomplete set``."""

@@ -38,6 +38,7 @@ __all__ = [
     "StaticData",
     "encode_ao_frame",
     "decode_ao_frame",
+    "AOFrameDecoder",
     "encode_static_request",
     "decode_static_request",
     "encode_static_reply",
@@ -65,6 +66,11 @@ _AO_FIXED = struct.Struct("<4sHHqqBB")  # magic, version, telescope, counter, t_
 _STATIC_FIXED = struct.Struct("<4sHHIddBB")  # magic, version, telescope, delay, pitch, rate, n, units_len
 _DESC = struct.Struct("<BB")  # dtype code, ndim
 _VERSION_AT = struct.Struct("<H")
+_COUNTER_TIME = struct.Struct("<qq")  # the two fields of the AO header that change every frame
+_COUNTER_AT = 8  # byte offset of the frame counter in the AO header
+_SHAPES = {n: struct.Struct(f"<{n}I") for n in range(4)}  # uint32 shapes of the usual ndims
+# Printable ASCII without space (0x21-0x7E): a name is valid when deleting these leaves nothing.
+_PRINTABLE = bytes(range(0x21, 0x7F))
 _AO_PARTS = 4
 _STATIC_PARTS = 3
 
@@ -136,6 +142,18 @@ class StaticData:
 
 # ---------------------------------------------------------------------------- helpers
 
+try:  # a received part is a zmq.Frame; pyzmq is needed only by the transports
+    from zmq import Frame as _ZmqFrame
+except ImportError:  # pragma: no cover - the package depends on pyzmq
+    _ZmqFrame = bytes
+#: Part types whose len() is their byte count and whose buffer is flat bytes (format "B").
+_FLAT_TYPES = frozenset({bytes, _ZmqFrame})
+
+
+def _part_bytes(part: Any) -> bytes:
+    """The bytes of a part of a `_FLAT_TYPES` type (a zmq.Frame caches its copy)."""
+    return part if type(part) is bytes else part.bytes
+
 
 def _wire_array(array: Any, name: str, codes: tuple[int, ...]) -> tuple[int, np.ndarray]:
     """Return (dtype code, C-contiguous little-endian array); copies only when needed."""
@@ -187,7 +205,8 @@ def _read_descriptors(
         offset += _DESC.size
         if len(header) < offset + 4 * ndim:
             raise WireError("truncated", "array shape")
-        shape = struct.unpack_from(f"<{ndim}I", header, offset)
+        layout = _SHAPES.get(ndim) or struct.Struct(f"<{ndim}I")
+        shape = layout.unpack_from(header, offset)
         offset += 4 * ndim
         out.append((code, tuple(shape)))
     return out, offset
@@ -223,7 +242,7 @@ def _telescope_name(topic: memoryview, prefix: bytes) -> str:
     if not raw.startswith(prefix) or len(raw) == len(prefix):
         raise WireError("bad topic", repr(raw[:40]))
     name = raw[len(prefix):]
-    if not all(0x21 <= b <= 0x7E for b in name):
+    if name.translate(None, _PRINTABLE):
         raise WireError("bad topic", repr(raw[:40]))
     return name.decode("ascii")
 
@@ -360,6 +379,96 @@ def _decode_ao(parts: Sequence[Any]) -> AOWireFrame:
     slopes = _map(bufs[2], s_code, s_shape, "residual_slopes")
     commands = _map(bufs[3], c_code, c_shape, "commands")
     return AOWireFrame(telescope, telescope_id, counter, timestamp_ns, slopes, commands, version)
+
+
+class AOFrameDecoder:
+    """`decode_ao_frame` for one stream, remembering the layout of the last valid message.
+
+    A telescope's topic, telescope id, array count, dtypes and shapes do not change from
+    frame to frame; only the counter and the timestamp do. Once a message has passed every
+    check of `decode_ao_frame`, a later message whose topic and header bytes other than
+    counter and timestamp are identical to it would pass the same checks, so only what can
+    still differ is checked: the number of frames, the counter's sign and the two buffer
+    lengths. Anything else - or any of those failing - goes through `decode_ao_frame`,
+    which gives the reason, so the result and the `WireError` are always exactly
+    `decode_ao_frame`'s.
+
+    Not thread-safe: one decoder per receive loop (`FrameLedger` holds one).
+    """
+
+    __slots__ = ("_topic", "_head", "_tail", "_header_len", "_name", "_telescope_id", "_arrays")
+
+    def __init__(self) -> None:
+        self._topic: bytes | None = None  # None: nothing validated yet, every message takes the full path
+
+    def decode(self, parts: Sequence[Any]) -> AOWireFrame:
+        """Decode one AO telemetry message, as `decode_ao_frame`.
+
+        Parameters
+        ----------
+        parts : sequence of bytes-like or zmq.Frame
+            The received multipart message.
+
+        Returns
+        -------
+        AOWireFrame
+            With array views on ``parts``' buffers (no copy).
+
+        Raises
+        ------
+        WireError
+            On any malformed input, with its ``reason``; never any other exception.
+        """
+        if self._topic is not None and type(parts) in (list, tuple) and len(parts) == _AO_PARTS:
+            try:
+                frame = self._decode_known(parts)
+            except Exception:  # whatever the shortcut trips on, the full decoder names it
+                frame = None
+            if frame is not None:
+                return frame
+        frame = decode_ao_frame(parts)
+        self._remember(parts)
+        return frame
+
+    def _decode_known(self, parts: Sequence[Any]) -> AOWireFrame | None:
+        """The frame if ``parts`` has the remembered layout and valid lengths, else None."""
+        topic, header, slopes, commands = parts
+        # Only parts whose len() is their byte count and whose buffer is those bytes, as
+        # `_as_buffer` would see them; any other type takes the full path.
+        flat = _FLAT_TYPES
+        if type(topic) not in flat or type(header) not in flat or type(slopes) not in flat or type(commands) not in flat:
+            return None
+        if _part_bytes(topic) != self._topic:
+            return None
+        raw = _part_bytes(header)
+        if len(raw) != self._header_len or raw[:_COUNTER_AT] != self._head or raw[_COUNTER_AT + 16:] != self._tail:
+            return None
+        counter, timestamp_ns = _COUNTER_TIME.unpack_from(raw, _COUNTER_AT)
+        (s_dtype, s_count, s_shape, s_bytes), (c_dtype, c_count, c_shape, c_bytes) = self._arrays
+        if counter < 0 or len(slopes) != s_bytes or len(commands) != c_bytes:
+            return None
+        return AOWireFrame(
+            self._name, self._telescope_id, counter, timestamp_ns,
+            np.frombuffer(slopes, dtype=s_dtype, count=s_count).reshape(s_shape),
+            np.frombuffer(commands, dtype=c_dtype, count=c_count).reshape(c_shape),
+            VERSION,
+        )
+
+    def _remember(self, parts: Sequence[Any]) -> None:
+        """Keep the layout of a message that `decode_ao_frame` has just accepted."""
+        bufs = [_as_buffer(p) for p in parts]
+        raw = bufs[1].tobytes()
+        (s_desc, c_desc), _ = _read_descriptors(memoryview(raw), _AO_FIXED.size, 2)
+        arrays = []
+        for code, shape in (s_desc, c_desc):
+            dtype = DTYPE_CODES[code]
+            count = int(np.prod(shape, dtype=np.int64))
+            arrays.append((dtype, count, shape, count * dtype.itemsize))
+        self._head, self._tail, self._header_len = raw[:_COUNTER_AT], raw[_COUNTER_AT + 16:], len(raw)
+        self._name = _telescope_name(bufs[0], b"ao/")
+        (self._telescope_id,) = struct.unpack_from("<H", raw, 6)
+        self._arrays = tuple(arrays)
+        self._topic = bufs[0].tobytes()
 
 
 # ---------------------------------------------------------------------------- static data
@@ -519,12 +628,18 @@ class FrameLedger:
     decoded: int = 0
     used: int = 0
     dropped: Counter = field(default_factory=Counter)
+    # The stream's decoder (remembers the telescope's layout); not a counter.
+    _decoder: AOFrameDecoder = field(default_factory=AOFrameDecoder, repr=False, compare=False)
 
     def decode(self, parts: Sequence[Any]) -> AOWireFrame | None:
-        """Decode and count one message; the frame, or None if it was dropped."""
+        """Decode and count one message; the frame, or None if it was dropped.
+
+        The decoding is `decode_ao_frame`'s (through an `AOFrameDecoder`, which skips the
+        re-validation of the stream's unchanging layout).
+        """
         self.received += 1
         try:
-            frame = decode_ao_frame(parts)
+            frame = self._decoder.decode(parts)
         except WireError as exc:
             self.dropped[exc.reason] += 1
             return None

@@ -30,6 +30,7 @@ State = Literal["tracking", "hold", "safe"]
 #: Highest delay-line index on both links (the CAN identifier's low nibble, 0-7).
 MAX_LINE = 7
 _UINT32 = 0xFFFFFFFF
+_DRIVE = int(DelayLineFault.DRIVE)  # a plain int: IntFlag's & runs in Python, per status
 # A received-status drain stops after this many messages per line and call, so a flood
 # cannot starve the control loop; the rest stays queued for the next call.
 _DRAIN_PER_LINE = 64
@@ -201,31 +202,44 @@ class ActuatorBackend(abc.ABC):
         if self.status_timeout_s == 0.0:
             raise ValueError("status_timeout_s must be > 0 s")
         # Integer limits: the transmitted value obeys these exactly.
-        self._lo_nm = np.ceil((self._centre - self._stroke) * 1e9).astype(np.int64)
-        self._hi_nm = np.floor((self._centre + self._stroke) * 1e9).astype(np.int64)
-        self._step_nm = np.floor(self._max_step * 1e9).astype(np.int64)
-        if np.any(self._lo_nm > self._hi_nm) or np.any(self._step_nm < 1):
+        lo_nm = np.ceil((self._centre - self._stroke) * 1e9).astype(np.int64)
+        hi_nm = np.floor((self._centre + self._stroke) * 1e9).astype(np.int64)
+        step_nm = np.floor(self._max_step * 1e9).astype(np.int64)
+        if np.any(lo_nm > hi_nm) or np.any(step_nm < 1):
             raise ValueError("stroke_m and max_step_m must each span at least 1 nm")
+        # The per-command state and limits are Python scalars in lists: for 2-8 lines a loop
+        # over floats and ints costs a fraction of the numpy calls on arrays that small
+        # (each ~1 us), and gives the same IEEE results (see `_limit`).
+        self._lo_nm: list[int] = lo_nm.tolist()
+        self._hi_nm: list[int] = hi_nm.tolist()
+        self._step_nm: list[int] = step_nm.tolist()
+        half_nm = 0.5e-9  # a clip is counted only beyond the wire's 0.5 nm rounding
+        self._centre_l: list[float] = self._centre.tolist()
+        self._stroke_lo_m: list[float] = (self._centre - self._stroke).tolist()
+        self._stroke_hi_m: list[float] = (self._centre + self._stroke).tolist()
+        self._stroke_tol_m: list[float] = (self._stroke + half_nm).tolist()
+        self._step_tol_m: list[float] = (self._max_step + half_nm).tolist()
         self._index = {line: i for i, line in enumerate(self.lines)}
-        self._last_nm = np.round(self._centre * 1e9).astype(np.int64)
+        self._last_nm: list[int] = np.round(self._centre * 1e9).astype(np.int64).tolist()
         self._started = False
         self._tracking = False  # a track command went out: the slew reference is ours from then on
         # Next sequence per line (uint32). It starts at 1 so that a node's "nothing applied
         # yet" echo (0) never looks like an echo of this backend's first command.
-        self._sequence = np.ones(n, dtype=np.int64)
+        self._sequence: list[int] = [1] * n
         self._heartbeat_counter = 0
         self._last_heartbeat_s: float | None = None
         self._now_s: float | None = None
-        self._last_status_s = np.full(n, np.nan)
-        self._silent = np.zeros(n, dtype=bool)
+        self._last_status_s: list[float] = [math.nan] * n
+        self._status_clock_unset = True  # some _last_status_s still NaN: no command on a clock yet
+        self._silent: list[bool] = [False] * n
         self._latest: dict[int, ActuatorStatus] = {}
         self.state: State = "hold"
         self.alarms: list[str] = []
         self.last_reason = ""
         self.ledger = MessageLedger()
         self._counts: Counter = Counter()
-        self._clipped_stroke = np.zeros(n, dtype=np.int64)
-        self._clipped_slew = np.zeros(n, dtype=np.int64)
+        self._clipped_stroke: list[int] = [0] * n
+        self._clipped_slew: list[int] = [0] * n
         self._closed = False
 
     # ------------------------------------------------------------------ commands
@@ -238,7 +252,7 @@ class ActuatorBackend(abc.ABC):
     @property
     def last_sent_m(self) -> NDArray[np.float64]:
         """Last setpoint transmitted per line (the slew reference), m."""
-        return self._last_nm * 1e-9
+        return np.array(self._last_nm, dtype=np.float64) * 1e-9
 
     def send(self, setpoints_m: ArrayLike, now_s: float) -> NDArray[np.float64]:
         """Command one tracking setpoint per line.
@@ -321,9 +335,10 @@ class ActuatorBackend(abc.ABC):
         """
         if self.state != "safe":
             return
-        self._silent[:] = False
+        self._silent = [False] * self.n_lines
         if self._now_s is not None:
-            self._last_status_s[:] = self._now_s
+            self._last_status_s = [self._now_s] * self.n_lines
+            self._status_clock_unset = False
         self.state = "hold"
         self._counts["fault resets"] += 1
         self.hold("fault reset")
@@ -379,17 +394,20 @@ class ActuatorBackend(abc.ABC):
             self._last_status_s[i] = self._now_s
         if not self._tracking:  # slew reference before the first setpoint: where the line is
             self._last_nm[i] = min(max(round(status.position_m * 1e9), self._lo_nm[i]), self._hi_nm[i])
-        if status.faults & DelayLineFault.DRIVE and self.state != "safe":
+        if int(status.faults) & _DRIVE and self.state != "safe":
             self.safe_state(f"line {status.line} drive fault")
 
     def _check_silent(self) -> None:
         if not self._started or self._now_s is None or self._closed:
             return
-        quiet = self._now_s - self._last_status_s > self.status_timeout_s
-        for i in np.flatnonzero(quiet & ~self._silent):
-            self._silent[i] = True
-            self.safe_state(f"line {self.lines[i]} silent")
-        self._silent &= quiet  # a line that answers again may alarm again later
+        now, timeout, silent = self._now_s, self.status_timeout_s, self._silent
+        for i, last in enumerate(self._last_status_s):
+            if now - last > timeout:  # False for NaN: a line not yet on the clock
+                if not silent[i]:
+                    silent[i] = True
+                    self.safe_state(f"line {self.lines[i]} silent")
+            else:
+                silent[i] = False  # a line that answers again may alarm again later
 
     def in_sync(self) -> bool:
         """True when every line's latest status echoes the last command sent to it.
@@ -402,7 +420,7 @@ class ActuatorBackend(abc.ABC):
             return False
         for i, line in enumerate(self.lines):
             status = self._latest.get(line)
-            if status is None or status.sequence_echo != (int(self._sequence[i]) - 1) & self.echo_mask:
+            if status is None or status.sequence_echo != (self._sequence[i] - 1) & self.echo_mask:
                 return False
         return True
 
@@ -469,7 +487,7 @@ class ActuatorBackend(abc.ABC):
         self._now_s = now
         return now
 
-    def _check_setpoints(self, setpoints_m: ArrayLike) -> NDArray[np.float64]:
+    def _check_setpoints(self, setpoints_m: ArrayLike) -> list[float]:
         try:
             q = np.asarray(setpoints_m, dtype=np.float64)
         except (TypeError, ValueError) as exc:
@@ -478,64 +496,91 @@ class ActuatorBackend(abc.ABC):
             raise ValueError(
                 f"setpoints_m must have shape ({self.n_lines},), one per line {list(self.lines)}, got {q.shape}"
             )
-        bad = ~np.isfinite(q)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"setpoints_m[{i}] (line {self.lines[i]}) is not finite: {q[i]!r}")
-        return q
+        values = q.tolist()
+        for i, v in enumerate(values):
+            if not math.isfinite(v):
+                raise ValueError(f"setpoints_m[{i}] (line {self.lines[i]}) is not finite: {q[i]!r}")
+        return values
 
-    def _limit(self, requested: NDArray[np.float64]) -> NDArray[np.int64]:
-        # Count only what exceeds a limit by more than the wire's 0.5 nm rounding.
-        half_nm = 0.5e-9
-        over = np.abs(requested - self._centre) > self._stroke + half_nm
-        self._clipped_stroke += over
-        req_nm = np.round(requested * 1e9)
-        target = np.clip(req_nm, self._lo_nm, self._hi_nm).astype(np.int64)
-        prev = self._last_nm
-        target_m_within = np.clip(requested, self._centre - self._stroke, self._centre + self._stroke)
-        self._clipped_slew += np.abs(target_m_within - prev * 1e-9) > self._max_step + half_nm
-        return np.clip(target, prev - self._step_nm, prev + self._step_nm)
+    def _limit(self, requested: list[float]) -> list[int]:
+        """Limited integer setpoints, nm; counts the clips.
 
-    def _command_all(self, setpoints_nm: NDArray[np.int64], command: Command) -> bool:
+        Per line, in float64 and integer arithmetic (the same IEEE operations as the
+        vectorised form): stroke clip of the rounded request into ``[lo, hi]``, then slew
+        clip to ``prev +- step``. A clip is counted only where the request exceeds the limit
+        by more than the wire's 0.5 nm rounding.
+        """
+        out = []
+        prev_nm, lo_nm, hi_nm, step_nm = self._last_nm, self._lo_nm, self._hi_nm, self._step_nm
+        for i, r in enumerate(requested):
+            if abs(r - self._centre_l[i]) > self._stroke_tol_m[i]:
+                self._clipped_stroke[i] += 1
+            x, lo, hi = r * 1e9, lo_nm[i], hi_nm[i]
+            # Clip, then round: lo and hi are integers, so this is round-half-even then clip,
+            # and a request beyond the float range (x = inf) never reaches round().
+            target = hi if x >= hi else lo if x <= lo else round(x)
+            prev = prev_nm[i]
+            within_m = min(max(r, self._stroke_lo_m[i]), self._stroke_hi_m[i])
+            if abs(within_m - prev * 1e-9) > self._step_tol_m[i]:
+                self._clipped_slew[i] += 1
+            step = step_nm[i]
+            out.append(prev + step if target > prev + step else prev - step if target < prev - step else target)
+        return out
+
+    def _command_all(self, setpoints_nm: Sequence[int], command: Command) -> bool:
         """Transmit one command per line with retries; False (and safe state) on failure."""
         timestamp_ns = time.time_ns()
+        transmit = self._transmit_setpoint
+        sequences, last_nm = self._sequence, self._last_nm
+        sent = 0
         for i, line in enumerate(self.lines):
             nm = int(setpoints_nm[i])
-            sequence = int(self._sequence[i])
-            error = self._with_retries(
-                lambda: self._transmit_setpoint(line, sequence, nm, command, timestamp_ns))
-            if error is not None:
-                self._counts["send failures"] += 1
-                self.safe_state(f"line {line}: transmit failed after {self.send_retries} retries: {error}")
-                return False
+            sequence = sequences[i]
+            try:
+                transmit(line, sequence, nm, command, timestamp_ns)
+            except ActuatorTransportError as first:
+                error = self._retry(lambda: transmit(line, sequence, nm, command, timestamp_ns), first)
+                if error is not None:
+                    self._counts["frames sent"] += sent
+                    self._counts["send failures"] += 1
+                    self.safe_state(f"line {line}: transmit failed after {self.send_retries} retries: {error}")
+                    return False
             # The number is consumed only once the frame is out: the node sees no gap.
-            self._sequence[i] = (sequence + 1) & _UINT32
-            self._last_nm[i] = nm
-            self._counts["frames sent"] += 1
+            sequences[i] = (sequence + 1) & _UINT32
+            last_nm[i] = nm
+            sent += 1
+        self._counts["frames sent"] += sent
         self._started = True
         self._tracking |= command == Command.TRACK
-        if self._now_s is not None:
+        if self._status_clock_unset and self._now_s is not None:
             # Silence is measured from the first command, not from construction.
-            self._last_status_s[np.isnan(self._last_status_s)] = self._now_s
+            self._last_status_s = [self._now_s if math.isnan(t) else t for t in self._last_status_s]
+            self._status_clock_unset = False
         return True
 
-    def _with_retries(self, transmit: Any) -> ActuatorTransportError | None:
-        error: ActuatorTransportError | None = None
-        for attempt in range(self.send_retries + 1):
+    def _retry(self, transmit: Any, error: ActuatorTransportError) -> ActuatorTransportError | None:
+        """Further attempts after the failed first one; None once one succeeds, else the last error."""
+        for _ in range(self.send_retries):
+            self._counts["retries"] += 1  # the previous attempt failed and is retried
             try:
                 transmit()
                 return None
             except ActuatorTransportError as exc:
                 error = exc
-                if attempt < self.send_retries:
-                    self._counts["retries"] += 1
         return error
+
+    def _with_retries(self, transmit: Any) -> ActuatorTransportError | None:
+        try:
+            transmit()
+            return None
+        except ActuatorTransportError as first:
+            return self._retry(transmit, first)
 
     def _broadcast_safe(self) -> None:
         for i, line in enumerate(self.lines):
-            sequence = int(self._sequence[i])
+            sequence = self._sequence[i]
             try:
-                self._transmit_setpoint(line, sequence, int(self._last_nm[i]), Command.SAFE, time.time_ns())
+                self._transmit_setpoint(line, sequence, self._last_nm[i], Command.SAFE, time.time_ns())
             except Exception:  # the safe state must be entered even with a dead link
                 self._counts["safe-state send failures"] += 1
                 continue

@@ -14,12 +14,16 @@ from typing import Any
 import zmq
 
 from drivers.actuator_can_frames import Command, ControllerState
-from drivers.actuator_wire import decode_status, encode_command, status_topic
+from drivers.actuator_wire import decode_status_fields, encode_command, status_topic
 from drivers.actuators.base import ActuatorBackend, ActuatorStatus, ActuatorTransportError
 
 __all__ = ["ZmqActuator"]
 
-
+# Plain ints: pyzmq's flag constants are IntFlag members, whose arithmetic runs in Python.
+_NOBLOCK = int(zmq.NOBLOCK)
+_SNDMORE_NOBLOCK = int(zmq.SNDMORE) | _NOBLOCK
+_EVENTS = int(zmq.EVENTS)
+_POLLIN = int(zmq.POLLIN)
 
 class ZmqActuator(ActuatorBackend):
     """Delay lines behind ZeroMQ PUB/SUB.
@@ -95,9 +99,15 @@ class ZmqActuator(ActuatorBackend):
     def _transmit_setpoint(
         self, line: int, sequence: int, setpoint_nm: int, command: Command, timestamp_ns: int
     ) -> None:
-        parts = encode_command(line, sequence, timestamp_ns, setpoint_nm, command)
+        topic, payload = encode_command(line, sequence, timestamp_ns, setpoint_nm, command)
+        # Two direct sends: what send_multipart does, without its per-part Python checks.
+        # Copying sends: for 29 bytes a copy is cheaper than a zero-copy Frame. Under
+        # XPUB_NODROP a refusal (zmq.Again) comes at the first part: the pipes count whole
+        # messages against the high-water mark, so a message is never left half sent.
+        pub = self._pub
         try:
-            self._pub.send_multipart(parts, zmq.NOBLOCK)
+            pub.send(topic, _SNDMORE_NOBLOCK)
+            pub.send(payload, _NOBLOCK)
         except zmq.Again as exc:
             raise ActuatorTransportError(f"ZeroMQ send to line {line} would block (queue full)") from exc
         except zmq.ZMQError as exc:
@@ -107,16 +117,28 @@ class ZmqActuator(ActuatorBackend):
         return None  # no heartbeat on ZeroMQ: the commands feed the node's watchdog
 
     def _receive_status(self, timeout_s: float) -> list[bytes] | None:
+        sub = self._sub
         try:
-            if timeout_s > 0 and not self._sub.poll(int(math.ceil(timeout_s * 1000)), zmq.POLLIN):
+            if timeout_s > 0:
+                if not sub.poll(int(math.ceil(timeout_s * 1000)), _POLLIN):
+                    return None
+            elif not sub.getsockopt(_EVENTS) & _POLLIN:
+                # Every drain ends on an empty queue: asking costs less than the raised Again.
                 return None
-            return self._sub.recv_multipart(zmq.NOBLOCK)
+            # recv_multipart, but reading "more" from the received Frame instead of asking
+            # the socket for RCVMORE after each part; the parts of a message come together.
+            frame = sub.recv(_NOBLOCK, copy=False)
+            parts = [frame.bytes]
+            while frame.more:
+                frame = sub.recv(_NOBLOCK, copy=False)
+                parts.append(frame.bytes)
+            return parts
         except zmq.Again:
             return None
 
     def _decode_status(self, raw: list[bytes]) -> ActuatorStatus:
-        msg = decode_status(raw)
-        return ActuatorStatus(msg.line, msg.sequence, msg.position_nm * 1e-9, msg.faults, msg.timestamp_ns)
+        line, sequence, timestamp_ns, position_nm, faults = decode_status_fields(raw)
+        return ActuatorStatus(line, sequence, position_nm * 1e-9, faults, timestamp_ns)
 
     def _close_transport(self) -> None:
         self._pub.close()
