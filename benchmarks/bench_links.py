@@ -10,6 +10,7 @@ Run::
     python benchmarks/bench_links.py throughput [--seconds 60] [--source plant|replay] [--transport ipc]
     python benchmarks/bench_links.py floor      [--seconds 10] [--telescopes 2 4] [--transport tcp]
     python benchmarks/bench_links.py ... [--wait-load 1.2] [--json out.json] [--frames per_frame.npz]
+    python benchmarks/bench_links.py latency ... [--fit-runner process|inline] [--busy-poll]
 
 1. ``latency``: config rates (AO 500 Hz), 2 UTs (the woofer needs two) and 4 UTs. Per AO frame
    set: wall-clock publish (``PlantRun.publish_ns``) -> receipt of the answer at the emulated
@@ -28,18 +29,16 @@ Run::
 ``publish_ns`` is taken once all telescopes' frames of a set were handed to ZeroMQ (as in
 ``PlantRun``), so "publish to first message" can be negative with several telescopes.
 
-How arrival is measured (and why not only with ``PlantRun.setpoint_arrival_ns``)
--------------------------------------------------------------------------------------
-``PlantNode`` marks an answer when a poll inside ``_idle_until`` finds the node's setpoint
-count grown: the mark is taken after the whole poll (every queued command decoded and every
-due status sent), never while the plant steps (a command queued during ``plant.step`` is
-marked after it), not at all when the count grows in the non-AO tick's ``poll(0)``, and it
-attributes answers by count (a late answer to frame n is booked to frame n+1). This script
-therefore also stamps each command where the node's transport hook returns it
-(``time.time_ns`` right after ``recv_multipart``), books the k-th track command of a line to
-the k-th frame set the controller acted on, and checks that booking with the command's own
-``timestamp_ns`` (it must fall inside the controller's handling of that set). Both figures are
-printed. The plant receives only while it idles between ticks (and not at all while it is
+How arrival is measured
+-----------------------
+``PlantNode`` stamps each command right after the node's transport returned it
+(``time.time_ns``, before decoding) and books it by sequence to the frame it answers
+(``PlantRun.setpoint_arrival_ns``; :class:`hil_sim.hil_node.SetpointArrivals`). This script
+keeps an independent check: it wraps the node's transport hook to stamp the same moment, books
+the k-th track command of a line to the k-th frame set the controller acted on, and checks that
+booking with the command's own ``timestamp_ns`` (it must fall inside the controller's handling
+of that set); the "hil_node mark" rows are the node's own figures and must agree.
+The plant receives only while it idles between ticks (and not at all while it is
 behind its schedule): a command computed while the plant was not idling, or that came out after
 that idle period ended, is counted as "held by the plant" and for it the figure is the plant's,
 not the link's (``*_not_held`` rows leave those out). ``*_controller_idle`` rows keep only the
@@ -252,12 +251,12 @@ def _plant_source(config: Config, seconds: float, out_path: str) -> None:
         idle_periods = BusyPeriods(n_ticks)
         idle = idle_periods.wrap(pn._idle_until)
 
-        def idle_until(t_perf: float, t_sim: float, pending) -> None:
+        def idle_until(t_perf: float, t_sim: float) -> None:
             # How far behind its wall-clock schedule the plant reaches each tick, s.
             if ticks[0] < n_ticks:
                 lateness[ticks[0]] = time.perf_counter() - t_perf
             ticks[0] += 1
-            idle(t_perf, t_sim, pending)
+            idle(t_perf, t_sim)
 
         pn._idle_until = idle_until
         run = pn.run(seconds)
@@ -538,8 +537,10 @@ def run_floor(config: Config, seconds: float, transport: str = "tcp") -> dict[st
 
 
 def bench_config(n_telescopes: int, seconds: float, frame_rate_hz: float | None = None,
-                 clock_rate_hz: float | None = None) -> Config:
+                 clock_rate_hz: float | None = None, extra: dict[str, Any] | None = None) -> Config:
     """``vlti_gravity`` with its first ``n_telescopes`` UTs, long enough for ``seconds``.
+
+    ``extra``: further dotted overrides (``{"controller.wind_fit_runner": "inline"}``).
 
     Raises
     ------
@@ -558,6 +559,7 @@ def bench_config(n_telescopes: int, seconds: float, frame_rate_hz: float | None 
         overrides["ao.frame_rate_hz"] = float(frame_rate_hz)
     if clock_rate_hz is not None:
         overrides["simulation.clock_rate_hz"] = float(clock_rate_hz)
+    overrides.update(extra or {})
     return load_config("vlti_gravity", overrides=overrides)
 
 
@@ -603,8 +605,6 @@ def run_links(config: Config, seconds: float, *, transport: str = "tcp", source:
             while node is None:
                 try:
                     node = ControllerNode(run_config, ctl.mode, ctl.woofer_gain, ctl.crossover_hz,
-                                          pipeline_options={"wind_window_s": ctl.wind_window_s,
-                                                            "wind_every_s": ctl.wind_every_s},
                                           record=False)
                 except RTCLinkError:
                     if not plant.is_alive():
@@ -636,7 +636,8 @@ def run_links(config: Config, seconds: float, *, transport: str = "tcp", source:
             node.run(should_stop=should_stop)
             rtc_counters = node.rtc.counters()
             actuator_counters = node.actuator.counters()
-            fits = np.asarray(node.pipeline.fit_durations_s)
+            fits = {"durations_s": node.pipeline.fit_durations_s, "waits_s": node.pipeline.fit_waits_s,
+                    "runner": node.pipeline.fit_runner.kind, "fallbacks": node.pipeline.fit_runner.fallbacks}
         finally:
             if node is not None:
                 node.close()
@@ -652,7 +653,8 @@ def run_links(config: Config, seconds: float, *, transport: str = "tcp", source:
     result["setup"] = {"telescopes": len(config.array.telescopes), "frame_rate_hz": config.ao.frame_rate_hz,
                        "clock_rate_hz": config.simulation.clock_rate_hz, "seconds": seconds,
                        "transport": transport + (" + CURVE" if transport == "tcp" else ""),
-                       "source": source, "mode": ctl.mode}
+                       "source": source, "mode": ctl.mode, "busy_poll": config.links.busy_poll,
+                       "wind_fit_runner": ctl.wind_fit_runner}
     result["load_average"] = {"before": list(load_before), "after": list(os.getloadavg())}
     return result
 
@@ -669,7 +671,7 @@ def _quantiles_us(values_ns: np.ndarray) -> dict[str, float | int]:
 
 
 def _analyse(config: Config, seconds: float, side: dict, probe: ControllerProbe, rtc_counters: dict,
-             actuator_counters: dict, fits: np.ndarray, rss_t: np.ndarray, rss_ctrl: np.ndarray,
+             actuator_counters: dict, fits: dict, rss_t: np.ndarray, rss_ctrl: np.ndarray,
              rss_plant: np.ndarray) -> dict[str, Any]:
     publish = side["publish_ns"]
     n_pub = publish.size
@@ -783,14 +785,22 @@ def _analyse(config: Config, seconds: float, side: dict, probe: ControllerProbe,
                   "ticks_behind_half_period": int(np.sum(lateness > 0.5 / tick_rate)),
                   "ticks_behind_1ms": int(np.sum(lateness > 1e-3)),
                   "lateness_us": _quantiles_us(np.maximum(lateness, 0.0) * 1e9)},
-        "wind_fits": {"n": int(fits.size), "median_ms": float(np.median(fits) * 1e3) if fits.size else None,
-                      "max_ms": float(fits.max() * 1e3) if fits.size else None},
+        "wind_fits": _fit_figures(fits),
         "memory": growth,
         "counters": json.loads(str(side["counters"])),
     }
 
 
 # ---------------------------------------------------------------------- report
+
+
+def _fit_figures(fits: dict) -> dict[str, Any]:
+    """Wind fits: where they ran, how long they took, how long the frame path waited for them."""
+    durations, waits = np.asarray(fits["durations_s"]), np.asarray(fits["waits_s"])
+    return {"runner": fits["runner"], "n": int(durations.size), "fallbacks": int(fits["fallbacks"]),
+            "median_ms": float(np.median(durations) * 1e3) if durations.size else None,
+            "max_ms": float(durations.max() * 1e3) if durations.size else None,
+            "wait_max_ms": float(waits.max() * 1e3) if waits.size else None}
 
 
 def format_table(results: list[dict[str, Any]]) -> str:
@@ -800,6 +810,8 @@ def format_table(results: list[dict[str, Any]]) -> str:
     for r in results:
         s = r["setup"]
         tag = f"{s['telescopes']} UT {s['frame_rate_hz']:.0f} Hz {s['transport']} {s['source']}"
+        if s.get("busy_poll"):
+            tag += " busy"
         for key in ("first_line", "last_line", "first_line_not_held", "first_line_controller_idle",
                     "last_line_controller_idle", "publish_to_controller",
                     "controller_compute", "send_to_node_last"):
@@ -829,7 +841,9 @@ def format_table(results: list[dict[str, Any]]) -> str:
         rows.append(f"{tag:<34} plant: {p['achieved_rate_x_realtime']:.3f} x real time, ticks behind by > half a "
                     f"tick {p['ticks_behind_half_period']}/{p['ticks']} (> 1 ms: {p['ticks_behind_1ms']}, "
                     f"lateness p50 {p['lateness_us'].get('p50', float('nan')):.0f} us); wind fits "
-                    f"{r['wind_fits']['n']} (median {r['wind_fits']['median_ms'] or float('nan'):.1f} ms)")
+                    f"{r['wind_fits']['n']} in {r['wind_fits']['runner']!r} (median "
+                    f"{r['wind_fits']['median_ms'] or float('nan'):.1f} ms, frame path waited at most "
+                    f"{r['wind_fits']['wait_max_ms'] or 0.0:.1f} ms, fallbacks {r['wind_fits']['fallbacks']})")
         if m:
             rows.append(f"{tag:<34} RSS growth {m['from_s']:.0f}-{m['to_s']:.0f} s: controller "
                         f"{m['controller_mb']:+.2f} MB (now {m['controller_rss_mb'][-1]:.0f} MB), plant "
@@ -860,6 +874,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--source", choices=("plant", "replay"), default="plant")
     parser.add_argument("--rate", type=float, default=None, help="AO frame rate, Hz (throughput default 1000)")
     parser.add_argument("--clock", type=float, default=None, help="plant clock, Hz (throughput default = rate)")
+    parser.add_argument("--fit-runner", choices=("process", "inline"), default=None,
+                        help="controller.wind_fit_runner (default: the config's, process)")
+    parser.add_argument("--busy-poll", action="store_true",
+                        help="links.busy_poll: the controller spins on its sockets (a core to spare)")
     parser.add_argument("--record", type=float, default=2.0, help="replay: plant output recorded, s")
     parser.add_argument("--json", type=Path, default=None, help="write every figure there")
     parser.add_argument("--wait-load", type=float, default=None,
@@ -900,7 +918,10 @@ def main(argv: list[str] | None = None) -> None:
         if args.wait_load is not None:
             _wait_for_quiet(args.wait_load, timeout_s=600.0)
         # The replay steps the plant only for the recording.
-        config = bench_config(n, args.record if args.source == "replay" else seconds, rate, clock)
+        extra: dict[str, Any] = {} if args.fit_runner is None else {"controller.wind_fit_runner": args.fit_runner}
+        if args.busy_poll:
+            extra["links.busy_poll"] = True
+        config = bench_config(n, args.record if args.source == "replay" else seconds, rate, clock, extra)
         results.append(run_links(config, seconds, transport=transport, source=args.source, record_s=args.record))
         print(format_table(results[-1:]), flush=True)
     if args.frames is not None:

@@ -372,6 +372,10 @@ class FringeTrackerConfig:
 #: Controller modes (``controller.mode``).
 CONTROLLER_MODES = ("open", "woofer", "prex+woofer")
 
+#: Where the controller node fits the wind (``controller.wind_fit_runner``;
+#: :data:`prex_ctrl.wind_fit_runner.FIT_RUNNERS`).
+WIND_FIT_RUNNERS = ("process", "inline")
+
 
 @dataclass(frozen=True)
 class ControllerConfig:
@@ -390,6 +394,15 @@ class ControllerConfig:
         Telemetry window of each wind fit, s.
     wind_every_s : float
         Interval between wind fits, s.
+    wind_fit_delay_s : float
+        From the end of a wind fit's window to the frame its wind takes effect, s (shorter than
+        ``wind_every_s``): the time the fit has off the frame path. The same in every run of a
+        config, so where the fit runs does not change the result.
+    wind_fit_runner : {"process", "inline"}
+        Where the controller node (``prex run``, ``prex hil`` over links) fits the wind:
+        ``process``, a worker process beside the frame path (no 6-15 ms fit inside a frame);
+        ``inline``, in the frame path. The in-process loop (``--links in-process``) and the
+        offline tools always fit inline.
     """
 
     mode: str = "prex+woofer"
@@ -397,10 +410,18 @@ class ControllerConfig:
     crossover_hz: float = _non_negative(default=0.0)
     wind_window_s: float = _bounded(0.1, 60.0, default=2.0)
     wind_every_s: float = _bounded(0.01, 60.0, default=1.0)
+    wind_fit_delay_s: float = _bounded(0.0, 10.0, default=0.1)
+    wind_fit_runner: str = "process"
 
     def check(self, path: str) -> None:
         if self.mode not in CONTROLLER_MODES:
             raise ConfigError(f"{path}.mode: expected one of {', '.join(CONTROLLER_MODES)}, got {self.mode!r}")
+        if self.wind_fit_runner not in WIND_FIT_RUNNERS:
+            raise ConfigError(f"{path}.wind_fit_runner: expected one of {', '.join(WIND_FIT_RUNNERS)}, "
+                              f"got {self.wind_fit_runner!r}")
+        if not self.wind_fit_delay_s < self.wind_every_s:
+            raise ConfigError(f"{path}.wind_fit_delay_s: must be shorter than wind_every_s "
+                              f"({self.wind_every_s} s), got {self.wind_fit_delay_s} s")
 
 
 #: Piston-actuator backends known to the driver registry (``links.actuator``).
@@ -509,6 +530,10 @@ class LinksConfig:
         The CAN bus.
     security : SecurityConfig
         CURVE keys and the plain-socket policy.
+    busy_poll : bool
+        The controller spins on its telemetry sockets instead of sleeping in ``poll``: saves
+        the wake-up of the frame path (~0.1-0.2 ms a frame on a VM) at the cost of a whole
+        core; only with a core to spare (an isolated CPU), never on a shared machine.
     """
 
     telemetry_endpoint: str = "ipc:///tmp/prex-rtc-telemetry"
@@ -527,6 +552,7 @@ class LinksConfig:
     actuator_status_timeout_s: float = _bounded(1e-3, 60.0, default=0.5)
     can: CanBusConfig = field(default_factory=CanBusConfig)
     security: SecurityConfig = field(default_factory=SecurityConfig)
+    busy_poll: bool = False
 
     def check(self, path: str) -> None:
         if self.actuator not in ACTUATOR_BACKENDS:

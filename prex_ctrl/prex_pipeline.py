@@ -5,10 +5,15 @@ Per AO frame ``n`` and telescope ``i`` (Perera et al. 2021, secs. 2-4)::
     S_pol[n]  = S_res[n] + IM @ V[n - k]             POL slopes (eq. 1), the 4 telescopes in one product
     tt[n]     = mean over the valid subapertures     global tip/tilt (sec. 3)
     ring      <- S_pol[n]                            the last ``wind_window_s`` of POL frames
-    every ``wind_every_s`` (once the ring is full):
+    every ``wind_every_s`` (once the ring is full), on the window ending at frame n:
         est_i   = estimate_wind(ring_i, analysis_mask=fully lit subapertures)       (sec. 4)
+    at frame n + D (D = ``fit_delay_s`` in frames, 0 by default):
         state_i = WindKalman_i.update(est_i, sigma from the fit's errors)           (finite winds only)
     P_i[n]    = P_i[n-1] - (tip vx_i + tilt vy_i) dt   with the filtered wind (eq. 2, frozen-flow sign)
+
+Where the fit runs is the ``fit_runner``'s business (:mod:`prex_ctrl.wind_fit_runner`): inline
+(in this call) or in a worker process while the next frames are handled; its result takes effect
+at frame n + D either way, so the two give the same pistons.
 
 Before the first wind the increments are zero (the pistons stay at 0): the tweeter has nothing
 to say and its gate is closed anyway.
@@ -38,7 +43,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from prex_ctrl.arguments import positive_finite
 from prex_ctrl.piston_prediction import PistonPredictor
-from prex_ctrl.wind_fit import QUALITY_OK, WindEstimate, estimate_wind
+from prex_ctrl.wind_fit import QUALITY_OK, WindEstimate
+from prex_ctrl.wind_fit_runner import FitResult, WindFitTask, make_fit_runner
 from prex_ctrl.wind_kalman import WindKalman, WindState, wind_direction_deg
 
 __all__ = ["PrexOutput", "PrexPipeline", "wind_measurement_cov"]
@@ -146,6 +152,15 @@ class PrexPipeline:
         Leak of the piston integrator, s (:class:`~prex_ctrl.piston_prediction.PistonPredictor`); None: none.
     wind_options : dict, optional
         Further keyword arguments of :func:`~prex_ctrl.wind_fit.estimate_wind`.
+    fit_delay_s : float, default 0
+        Time from the end of a fit's window to the frame its wind takes effect, s (rounded to
+        frames, ``D``; less than ``wind_every_s``). 0: the frame that completes the window.
+        A worker process needs ``D`` frames to fit while the loop goes on (~0.1 s).
+    fit_runner : {"inline", "process"}, default "inline"
+        Where the fit is computed (:func:`~prex_ctrl.wind_fit_runner.make_fit_runner`); with
+        ``"process"`` call :meth:`close` (or use ``with``) to stop the worker.
+    fit_runner_options : dict, optional
+        Further keyword arguments of the runner (``timeout_s``, ``nice``, ...).
     lead_frames : float, default 0
         Prediction horizon ``L`` of the output pistons, AO frames: ``P[n] + L dP[n]`` (a linear
         extrapolation of frozen flow) to make up for the latency between the AO frame and the
@@ -153,8 +168,9 @@ class PrexPipeline:
 
     Notes
     -----
-    No I/O and no clock: ``time_s`` comes with the frame. :attr:`timings` records the wall time
-    of the wind fits (``time.perf_counter``), for the benchmark only.
+    No I/O and no clock (a ``"process"`` runner aside): ``time_s`` comes with the frame.
+    :attr:`fit_durations_s` records the wall time of the wind fits (``time.perf_counter``) and
+    :attr:`fit_waits_s` how long the frame path waited for them, for the benchmarks only.
     """
 
     def __init__(
@@ -174,6 +190,9 @@ class PrexPipeline:
         leak_tau_s: float | None = None,
         wind_options: dict | None = None,
         lead_frames: float = 0.0,
+        fit_delay_s: float = 0.0,
+        fit_runner: str = "inline",
+        fit_runner_options: dict | None = None,
     ) -> None:
         if isinstance(n_telescopes, bool) or not isinstance(n_telescopes, (int, np.integer)) or n_telescopes < 1:
             raise ValueError(f"n_telescopes must be a positive integer, got {n_telescopes!r}")
@@ -208,6 +227,12 @@ class PrexPipeline:
             self._analysis = am
         self._window = max(int(round(positive_finite(wind_window_s, "wind_window_s", "s") * self._rate)), 8)
         self._every = max(int(round(positive_finite(wind_every_s, "wind_every_s", "s") * self._rate)), 1)
+        if not (math.isfinite(fit_delay_s) and fit_delay_s >= 0.0):
+            raise ValueError(f"fit_delay_s must be a finite number of seconds >= 0, got {fit_delay_s!r}")
+        self._delay = int(round(fit_delay_s * self._rate))
+        if self._delay >= self._every:
+            raise ValueError(f"fit_delay_s = {fit_delay_s} s ({self._delay} frames) must be shorter than "
+                             f"wind_every_s ({self._every} frames): one fit at a time")
         self._kalman_options = dict(kalman_options or {})
         self._sigma_floor = float(sigma_floor_m_s)
         self._wind_options = dict(wind_options or {})
@@ -219,6 +244,10 @@ class PrexPipeline:
         flat = self._iy * self._n + self._ix
         self._take = np.concatenate([flat, flat + self._n * self._n])
         self._predictor = PistonPredictor(self._n_tel, self._dt, leak_tau_s)
+        # Ring of W + D + 1 slots: the window being fitted stays intact until collected.
+        task = WindFitTask(self._n_tel, self._window, self._window + self._delay + 1, self._mask,
+                           self._analysis, self._rate, self._pitch, dict(self._wind_options))
+        self._runner = make_fit_runner(fit_runner, task, **(fit_runner_options or {}))
         self.reset()
 
     # ------------------------------------------------------------------ properties
@@ -268,6 +297,21 @@ class PrexPipeline:
         return np.array(self._fit_durations)
 
     @property
+    def fit_waits_s(self) -> NDArray[np.float64]:
+        """Time the frame path waited for each wind fit's result, s (0 inline: see durations)."""
+        return np.array(self._fit_waits)
+
+    @property
+    def fit_delay_frames(self) -> int:
+        """Frames from the end of a fit's window to the frame its wind takes effect, ``D``."""
+        return self._delay
+
+    @property
+    def fit_runner(self):
+        """The wind-fit runner (:mod:`prex_ctrl.wind_fit_runner`): its ``kind``, ``fallbacks``."""
+        return self._runner
+
+    @property
     def frames(self) -> int:
         """Frames processed since :meth:`reset`."""
         return self._count
@@ -275,8 +319,9 @@ class PrexPipeline:
     def reset(self) -> None:
         """Forget the telemetry, the winds and the pistons."""
         self._cmd_ring = np.zeros((max(self._k, 1), self._n_tel, self._a))
-        self._pol_ring = np.full((self._n_tel, self._window, 2 * self._v), np.nan)
-        self._pos = 0
+        self._runner.discard_pending()
+        self._runner.ring[:] = np.nan
+        self._pending: tuple[int, int, float] | None = None  # (ticket, frames at apply, window end time)
         self._count = 0
         self._since_fit = 0
         self._pol = np.zeros((self._n_tel, 2 * self._v))
@@ -289,7 +334,18 @@ class PrexPipeline:
         self._state: WindState | None = None
         self._history: list = []
         self._fit_durations: list[float] = []
+        self._fit_waits: list[float] = []
         self._predictor.reset()
+
+    def close(self) -> None:
+        """Stop the fit runner's worker, if any (the pipeline cannot fit afterwards)."""
+        self._runner.close()
+
+    def __enter__(self) -> PrexPipeline:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     # ------------------------------------------------------------------ stepping
     def on_frames(self, residual_slopes: ArrayLike, commands: ArrayLike, time_s: float) -> PrexOutput:
@@ -327,8 +383,8 @@ class PrexPipeline:
         # POL of all telescopes: one (n_tel, A) @ (A, 2V) product.
         np.matmul(applied, self._im_t, out=self._dm)
         np.add(res.reshape(nt, 2 * n * n)[:, self._take], self._dm, out=self._pol)
-        self._pol_ring[:, self._pos, :] = self._pol
-        self._pos = (self._pos + 1) % self._window
+        ring = self._runner.ring
+        ring[:, count % ring.shape[1], :] = self._pol
         v = self._v
         tt = self._tt
         tt[:, 0] = self._pol[:, :v].mean(axis=1)
@@ -340,9 +396,14 @@ class PrexPipeline:
             tt[~np.isfinite(tt)] = 0.0
         self._count = count + 1
         self._since_fit += 1
-        fitted = False
         if self._count >= self._window and self._since_fit >= self._every:
-            self._fit(float(time_s))
+            self._since_fit = 0
+            self._pending = (self._runner.submit(count), self._count + self._delay, float(time_s))
+        fitted = False
+        if self._pending is not None and self._count >= self._pending[1]:
+            ticket, _, window_end_s = self._pending
+            self._pending = None
+            self._apply_fit(self._runner.collect(ticket), window_end_s)
             fitted = True
         pistons = self._predictor.update(tt, self._wind)
         if self._lead:
@@ -352,24 +413,12 @@ class PrexPipeline:
         return PrexOutput(pistons, self._quality, self._state, tt.copy(), self._wind.copy(),
                           fitted, float(time_s))
 
-    def _ordered_window(self, i: int) -> NDArray[np.float64]:
-        """Telescope i's POL ring, oldest first, as (T, 2, N, N) with NaN outside the mask."""
-        ring = self._pol_ring[i]
-        ordered = np.concatenate([ring[self._pos:], ring[: self._pos]]) if self._pos else ring
-        out = np.full((self._window, 2, self._n, self._n), np.nan)
-        v = self._v
-        out[:, 0, self._iy, self._ix] = ordered[:, :v]
-        out[:, 1, self._iy, self._ix] = ordered[:, v:]
-        return out
-
-    def _fit(self, now: float) -> None:
+    def _apply_fit(self, result: FitResult, now: float) -> None:
+        """Kalman-filter the fit of the window ending at time ``now`` (s) into the wind."""
         t0 = time.perf_counter()
-        self._since_fit = 0
         qualities, states, covs = [], [], []
         accepted, layer_change, consecutive, rejected = True, False, 0, 0
-        for i in range(self._n_tel):
-            est = estimate_wind(self._ordered_window(i), self._mask, self._rate, self._pitch,
-                                analysis_mask=self._analysis, **self._wind_options)
+        for i, est in enumerate(result.estimates):
             self._estimates[i] = est
             qualities.append(est.quality)
             if math.isfinite(est.vx_m_s) and math.isfinite(est.vy_m_s):
@@ -399,4 +448,5 @@ class PrexPipeline:
                 consecutive_rejected=consecutive,
             )
         self._history.append((now, list(self._estimates), self._state))
-        self._fit_durations.append(time.perf_counter() - t0)
+        self._fit_durations.append(result.compute_s + time.perf_counter() - t0)
+        self._fit_waits.append(result.wait_s)

@@ -40,7 +40,8 @@ def replayed(run_files, tmp_path_factory):
 def test_json_compares_with_truth_and_ft(replayed):
     payload, report = replayed
     assert payload["baselines"] == ["U1U2"] and payload["telescopes"] == ["U1", "U2"]
-    assert payload["start_s"] == pytest.approx(3.5)  # 2 s window + 1 s fit interval + 0.5 s fade
+    # 2 s window + 1 s fit interval + 0.1 s fit delay (controller.wind_fit_delay_s) + 0.5 s fade
+    assert payload["start_s"] == pytest.approx(3.6)
     true, ft = payload["comparisons"]["true"], payload["comparisons"]["ft"]
     # P-REx predicts the noise-free single-layer OPD: residual a small part of it, in total and above 1 Hz
     assert true["residual_std_nm"][0] < 0.1 * true["opd_std_nm"][0]
@@ -50,7 +51,8 @@ def test_json_compares_with_truth_and_ft(replayed):
     assert ft["opd_std_nm"][0] == pytest.approx(true["opd_std_nm"][0], rel=0.02)
     assert ft["rate_hz"] == pytest.approx(1000.0)
     # wind fits from 2 s, once a second, on each telescope: the simulated 10 m/s at 45 deg
-    assert [round(w["time_s"]) for w in payload["wind_fits"]] == [2, 3, 4, 5, 6]
+    # the fit of the window that ends with the data (6 s) would be applied 0.1 s later: none
+    assert [round(w["time_s"]) for w in payload["wind_fits"]] == [2, 3, 4, 5]
     for fit in payload["wind_fits"]:
         for tel in fit["telescopes"]:
             assert tel["quality"] == "ok" and tel["speed_m_s"] == pytest.approx(10.0, rel=0.05)

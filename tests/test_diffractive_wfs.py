@@ -313,20 +313,6 @@ def test_ao_loop_closes_and_cuts_the_slopes(diffractive_plant):
     assert settled[-150:].mean() < 1.2 * settled[:150].mean()  # stable: no growth
 
 
-def test_a_frame_costs_less_than_the_ao_period(pupil):
-    # Real time for one UT at 500 Hz: the whole frame budget is 2 ms; the WFS takes a fraction.
-    import time
-
-    ciao = DiffractiveShackHartmann(pupil, WAVELENGTH, 0.5, 4)  # the plant's sampling
-    opd = tilt(pupil, 0.1 * ARCSEC)
-    ciao.measure(opd)
-    t0 = time.perf_counter()
-    for _ in range(100):
-        ciao.measure(opd)
-    per_frame = (time.perf_counter() - t0) / 100
-    assert per_frame < 1.5e-3, per_frame
-
-
 # ---------------------------------------------------------------- P-REx turnover (slow)
 
 

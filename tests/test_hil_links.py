@@ -42,10 +42,17 @@ def _ledger_exact(counters: dict, names=("U1", "U2")) -> None:
     assert node["received"] == node["used"] + sum(node["dropped"].values())
 
 
-@pytest.mark.parametrize("transport, actuator", [("ipc", "zmq"), ("tcp", "zmq"), ("ipc", "can")])
-def test_lockstep_run_over_the_links_is_the_in_process_run(config, in_process, transport, actuator):
+@pytest.mark.parametrize("transport, actuator, busy_poll", [("ipc", "zmq", False), ("tcp", "zmq", True),
+                                                           ("ipc", "can", False)])
+def test_lockstep_run_over_the_links_is_the_in_process_run(config, in_process, transport, actuator, busy_poll):
+    """The controller node fits the wind in a worker process, the in-process loop inline: same run."""
+    if busy_poll:
+        config = load_config(None, overrides={"simulation.duration_s": SECONDS, "array.telescopes": TWO_UTS,
+                                              "links.busy_poll": True})
     over = run_over_links(config, "prex+woofer", SECONDS, woofer_gain=GAIN, crossover_hz=0.0,
                           transport=transport, actuator=actuator)
+    fits = over.counters["links"]["controller"]["wind fits"]
+    assert fits["runner"] == "process" and fits["fits"] == 3 and fits["fallbacks"] == 0, fits
     frames = int(SECONDS * config.ao.frame_rate_hz)
     rtc = over.counters["links"]["controller"]["rtc"]
     assert rtc["frame sets"]["completed"] == frames and over.counters["links"]["late_frames"] == 0

@@ -50,6 +50,7 @@ CHOICES = {
     "wfs.model": config_module.WFS_MODELS,
     "dm.layout": ("fried", "rings"),  # checked in DeformableMirrorConfig.check
     "controller.mode": config_module.CONTROLLER_MODES,
+    "controller.wind_fit_runner": config_module.WIND_FIT_RUNNERS,
     "links.actuator": config_module.ACTUATOR_BACKENDS,
 }
 #: Unit of a key by the end of its name (config.py: "the unit in the key's name"); longest first.

@@ -33,7 +33,7 @@ from scipy import signal
 
 from hil_sim.plant import HILPlant, PlantStep
 from hil_sim.recorder import TelemetryRecorder
-from prex_ctrl.config import Config
+from prex_ctrl.config import Config, ControllerConfig
 from prex_ctrl.loop_tuning import TuningResult, tune, woofer_loop
 from prex_ctrl.prex_pipeline import PrexPipeline
 from prex_ctrl.spectra import band_mean, coherence
@@ -173,9 +173,24 @@ def chain_latency_s(config: Config) -> float:
     return config.fringe_tracker.latency_s + config.delay_line.latency_s + 1.0 / config.ao.frame_rate_hz
 
 
+def pipeline_settings(ctl: ControllerConfig) -> dict:
+    """The :class:`PrexPipeline` options a ``controller`` config section fixes for every run.
+
+    Window, fit interval and the fit's delay: the in-process loop, the controller node and
+    ``prex replay`` (on the section's defaults) take them from here, so a lock-stepped HIL run
+    is the in-process run whichever runner fits, and a replay is the run it replays.
+    """
+    return {"wind_window_s": ctl.wind_window_s, "wind_every_s": ctl.wind_every_s,
+            "fit_delay_s": ctl.wind_fit_delay_s}
+
+
 def make_pipeline(plant: HILPlant, **options) -> PrexPipeline:
-    """The streaming P-REx for the plant's telescopes (subapertures at their lit-area centroids)."""
+    """The streaming P-REx for the plant's telescopes (subapertures at their lit-area centroids).
+
+    ``options`` override :func:`pipeline_settings`; the fit runs inline.
+    """
     cfg = plant.config
+    options = {**pipeline_settings(cfg.controller), **options}
     options["wind_options"] = {**wind_fit_inputs(plant.subap_mask, cfg.telescope.diameter_m,
                                                  cfg.telescope.central_obstruction_m),
                                **options.get("wind_options", {})}
@@ -194,7 +209,7 @@ def make_controller(config: Config, mode: str, woofer_gain: float, crossover_hz:
 
 
 def _settle_default(pipeline: PrexPipeline, fade_time_s: float) -> float:
-    return (pipeline.window_frames + pipeline.every_frames) * pipeline.dt + fade_time_s
+    return (pipeline.window_frames + pipeline.every_frames + pipeline.fit_delay_frames) * pipeline.dt + fade_time_s
 
 
 def _prewhitened_csd(x: np.ndarray, y: np.ndarray, rate: float, nperseg: int) -> tuple[np.ndarray, np.ndarray]:

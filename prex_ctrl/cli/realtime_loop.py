@@ -34,14 +34,14 @@ from dataclasses import dataclass, field
 from itertools import combinations
 
 import numpy as np
-from scipy.ndimage import gaussian_filter
 
-from prex_ctrl.cli.closed_loop import make_controller
+from prex_ctrl.cli.closed_loop import make_controller, pipeline_settings
 from prex_ctrl.cli.wind_command import json_safe
 from prex_ctrl.config import Config
 from prex_ctrl.pol_slopes import slopes_to_m_per_m
 from prex_ctrl.prex_pipeline import PrexPipeline
 from prex_ctrl.subaperture_geometry import wind_fit_inputs
+from prex_ctrl.wind_fit_runner import warm_up_slopes
 
 PROTOCOL = "prex-wire 1"
 
@@ -119,41 +119,53 @@ class ControllerNode:
                              f"{config.ao.frame_rate_hz} Hz")
         self.slope_units = ref.slope_units
         tel = config.telescope
-        options = dict(pipeline_options or {})
+        options = {**pipeline_settings(config.controller), **(pipeline_options or {})}
+        runner = options.pop("fit_runner", config.controller.wind_fit_runner)
         options["wind_options"] = {**wind_fit_inputs(ref.subap_mask, tel.diameter_m, tel.central_obstruction_m),
                                    **options.get("wind_options", {})}
 
-        def pipeline() -> PrexPipeline:
+        def pipeline(runner: str) -> PrexPipeline:
             return PrexPipeline(len(self.names), ref.interaction_matrix, ref.subap_mask,
-                                ref.loop_delay_frames, self.frame_rate_hz, ref.subap_pitch_m, **options)
+                                ref.loop_delay_frames, self.frame_rate_hz, ref.subap_pitch_m,
+                                fit_runner=runner, **options)
 
-        _warm_up(pipeline(), ref.subap_mask, ref.interaction_matrix.shape[1])  # compile now, not mid-loop
-        self.pipeline = pipeline()
-        self.mode = mode
-        self.controller = make_controller(config, mode, woofer_gain, crossover_hz, **(controller_options or {}))
-        dl = config.delay_line
-        actuator_options: dict = {
-            "stroke_m": dl.carriage_stroke_m + dl.piezo_stroke_m,
-            "max_step_m": dl.slew_rate_m_s / self.frame_rate_hz,
-            "send_retries": links.send_retries,
-            "status_timeout_s": links.actuator_status_timeout_s,
-        }
-        if links.actuator == "zmq":
-            actuator_options.update(command_endpoint=links.actuator_command_endpoint,
-                                    status_endpoint=links.actuator_status_endpoint,
-                                    security=self.security, context=self.context)
-        elif links.actuator == "can":
-            actuator_options.update(interface=links.can.interface, channel=links.can.channel,
-                                    bus_options=links.can.bus_options)
-        self.actuator = open_actuator(links.actuator, lines=config.delay_line_indices, **actuator_options)
+        with pipeline("inline") as throwaway:  # compile now, not mid-loop
+            _warm_up(throwaway, ref.subap_mask, ref.interaction_matrix.shape[1])
+        self.pipeline = pipeline(runner)
+        self.actuator = None
         self._authenticator = None
-        if self.security.curve:  # the status PUB is a server: only authorised displays may listen
-            self._authenticator = start_authenticator(self.context, self.security)
-        self.status_socket = self.context.socket(zmq.PUB)
-        self.status_socket.setsockopt(zmq.LINGER, 0)
-        secure_server(self.status_socket, links.status_endpoint, self.security)
-        self.status_socket.bind(links.status_endpoint)
+        self.status_socket = None
+        try:
+            self.mode = mode
+            self.controller = make_controller(config, mode, woofer_gain, crossover_hz, **(controller_options or {}))
+            dl = config.delay_line
+            actuator_options: dict = {
+                "stroke_m": dl.carriage_stroke_m + dl.piezo_stroke_m,
+                "max_step_m": dl.slew_rate_m_s / self.frame_rate_hz,
+                "send_retries": links.send_retries,
+                "status_timeout_s": links.actuator_status_timeout_s,
+            }
+            if links.actuator == "zmq":
+                actuator_options.update(command_endpoint=links.actuator_command_endpoint,
+                                        status_endpoint=links.actuator_status_endpoint,
+                                        security=self.security, context=self.context)
+            elif links.actuator == "can":
+                actuator_options.update(interface=links.can.interface, channel=links.can.channel,
+                                        bus_options=links.can.bus_options)
+            self.actuator = open_actuator(links.actuator, lines=config.delay_line_indices, **actuator_options)
+            if self.security.curve:  # the status PUB is a server: only authorised displays may listen
+                self._authenticator = start_authenticator(self.context, self.security)
+            self.status_socket = self.context.socket(zmq.PUB)
+            self.status_socket.setsockopt(zmq.LINGER, 0)
+            secure_server(self.status_socket, links.status_endpoint, self.security)
+            self.status_socket.bind(links.status_endpoint)
+        except BaseException:  # release what was opened: the lines, the worker, the sockets
+            if self.actuator is not None:
+                self.actuator.close()
+            self._release()
+            raise
         self._status_period_s = 1.0 / links.status_rate_hz
+        self._busy_poll = bool(links.busy_poll)
         self._next_status = 0.0
         self.frozen = False
         self.freezes = 0
@@ -188,7 +200,7 @@ class ControllerNode:
         from drivers.fringe_wire import FringeWireMeasurement
         from drivers.rtc_client import FrameSet
 
-        event = self.rtc.receive(timeout_s)
+        event = self._receive(timeout_s)
         now = time.monotonic()
         acted = False
         if isinstance(event, FringeWireMeasurement):
@@ -206,6 +218,16 @@ class ControllerNode:
             self._publish_status()
             self._next_status = now + self._status_period_s
         return acted
+
+    def _receive(self, timeout_s: float):
+        """The RTC client's next event; with ``links.busy_poll`` by spinning, not sleeping."""
+        if not self._busy_poll:
+            return self.rtc.receive(timeout_s)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            event = self.rtc.receive(0.0)
+            if event is not None or time.monotonic() >= deadline:
+                return event
 
     def _on_frame_set(self, frames) -> None:
         t0 = time.perf_counter()
@@ -299,8 +321,16 @@ class ControllerNode:
             "commands_m": {str(line): float(v) for line, v in zip(self.actuator.lines, setpoints)},
             "counters": {"rtc": self.rtc.counters(), "actuator": self.actuator.counters(),
                          "freezes": self.freezes, "alarms": list(self.actuator.alarms),
-                         "controller": self.controller.counters},
+                         "controller": self.controller.counters, "wind fits": self.wind_fit_counters()},
         }
+
+    def wind_fit_counters(self) -> dict:
+        """Where the wind fits ran, how many, how many fell back inline, the longest wait (s)."""
+        runner = self.pipeline.fit_runner
+        waits = self.pipeline.fit_waits_s
+        return {"runner": runner.kind, "fits": int(waits.size), "fallbacks": int(runner.fallbacks),
+                "fallback reasons": list(getattr(runner, "fallback_reasons", []))[-3:],
+                "longest wait s": float(waits.max()) if waits.size else 0.0}
 
     def _publish_status(self) -> None:
         import zmq
@@ -317,12 +347,18 @@ class ControllerNode:
         try:
             self.actuator.close()
         finally:
-            self.rtc.close()
+            self._release()
+
+    def _release(self) -> None:
+        """Stop the wind-fit worker and close the sockets (not the actuator)."""
+        self.pipeline.close()
+        self.rtc.close()
+        if self.status_socket is not None:
             self.status_socket.close(linger=0)
-            if self._authenticator is not None:  # its ZAP socket would block term()
-                self._authenticator.stop()
-            if self._own_context:
-                self.context.term()
+        if self._authenticator is not None:  # its ZAP socket would block term()
+            self._authenticator.stop()
+        if self._own_context:
+            self.context.term()
 
     def __enter__(self) -> ControllerNode:
         return self
@@ -337,14 +373,9 @@ def _warm_up(pipeline: PrexPipeline, subap_mask: np.ndarray, n_commands: int) ->
     numba compiles the covariance and fit kernels on their first call (seconds on a cold
     cache); inside the loop that would stall one frame for that long.
     """
-    mask = np.asarray(subap_mask, dtype=bool)
-    n = mask.shape[0]
-    rng = np.random.default_rng(0)
-    # A smooth field (a few subapertures across), so the fit finds a Gaussian-like peak.
-    field = gaussian_filter(rng.standard_normal((2, 3 * n, 4 * n)), sigma=(0, 1.5, 1.5))[:, n:2 * n, :]
+    frames = pipeline.window_frames + pipeline.fit_delay_frames + 1
+    slopes = warm_up_slopes(subap_mask, frames)
     commands = np.zeros((pipeline.n_telescopes, n_commands))
-    for k in range(pipeline.window_frames + 1):
-        shift = k // 25  # one subaperture per 25 frames: a peak the fit can find
-        frame = np.where(mask, field[:, :, shift:shift + n] if shift + n <= 4 * n else field[:, :, -n:], np.nan)
-        pipeline.on_frames(np.broadcast_to(frame, (pipeline.n_telescopes, 2, n, n)), commands,
+    for k in range(frames):
+        pipeline.on_frames(np.broadcast_to(slopes[k], (pipeline.n_telescopes, *slopes.shape[1:])), commands,
                            k * pipeline.dt)

@@ -2,8 +2,9 @@
 
 One telemetry file per telescope (project NPZ or AOT FITS). Each file is streamed frame by
 frame through :class:`prex_ctrl.prex_pipeline.PrexPipeline` exactly as the controller runs in
-``prex hil`` (POL slopes, wind fit every second on the last 2 s from the fully illuminated
-subapertures, Kalman filter, piston integration), one pipeline per telescope so that
+``prex hil`` with the default ``controller`` settings (POL slopes, wind fit every second on the
+last 2 s from the fully illuminated subapertures, applied ``wind_fit_delay_s`` = 0.1 s after
+its window ends, Kalman filter, piston integration), one pipeline per telescope so that
 telescopes with different interaction matrices can be mixed; the pipelines share no state,
 so this gives the pistons of one multi-telescope pipeline. The P-REx OPD of baseline (i, j)
 is ``P_i - P_j`` for every pair of files given, in the order given.
@@ -16,8 +17,8 @@ It is compared (Perera et al. 2021, figures 11-13 and the rms-at-1-Hz table) wit
   baselines with the first file. The FT series is compared on its own time grid (the P-REx
   OPD interpolated to it): a 100 Hz FT has nothing to say above 50 Hz.
 
-Statistics start after the wind window, one fit interval and the tweeter's fade-in (3.5 s
-with the defaults), as in ``prex hil``, so a replay of the open-loop telemetry that
+Statistics start after the wind window, one fit interval, the fit's delay and the tweeter's
+fade-in (3.6 s with the defaults), as in ``prex hil``, so a replay of the open-loop telemetry that
 ``prex hil --report`` writes gives the P-REx residual of the run.
 """
 
@@ -122,7 +123,10 @@ def register(commands: argparse._SubParsersAction) -> None:
                         help="write the figures (PNG) and replay.json into DIR")
     parser.add_argument("--start-s", type=float, default=None,
                         help="start of the statistics, s from the first frame "
-                             "(default: wind window + one fit interval + 0.5 s fade, 3.5 s)")
+                             "(default: wind window + one fit interval + fit delay + 0.5 s fade, 3.6 s)")
+    parser.add_argument("--fit-delay-s", type=float, default=None,
+                        help="delay from the end of a wind window to the use of its fit, s, as "
+                             "controller.wind_fit_delay_s of the recorded run (default 0.1)")
     parser.set_defaults(run=run)
 
 
@@ -182,9 +186,10 @@ def replay(
         Their file names (messages, output).
     start_s : float, optional
         Statistics start, s from the first frame (default: wind window + one fit
-        interval + :data:`FADE_S`).
+        interval + fit delay + :data:`FADE_S`).
     pipeline_options : dict, optional
-        Further arguments of :class:`~prex_ctrl.prex_pipeline.PrexPipeline`.
+        Arguments of :class:`~prex_ctrl.prex_pipeline.PrexPipeline` over those of the default
+        ``controller`` section (window, fit interval, fit delay), which ``prex hil`` uses.
     progress : callable, optional
         Called with the fraction done, about once per second of data.
 
@@ -192,6 +197,8 @@ def replay(
     -------
     ReplayResult
     """
+    from prex_ctrl.cli.closed_loop import pipeline_settings
+    from prex_ctrl.config import ControllerConfig
     from prex_ctrl.prex_pipeline import PrexPipeline  # filterpy and scipy.stats: ~1 s, only when replaying
     from prex_ctrl.subaperture_geometry import wind_fit_inputs
 
@@ -203,7 +210,7 @@ def replay(
     pipelines, inputs = [], []
     for rec in records:
         res, cmd, im, delay = _pipeline_inputs(rec)
-        options = dict(pipeline_options or {})
+        options = {**pipeline_settings(ControllerConfig()), **(pipeline_options or {})}
         options["wind_options"] = {**wind_fit_inputs(rec.subap_mask, rec.telescope_diameter_m,
                                                      rec.central_obstruction_m), **options.get("wind_options", {})}
         pipelines.append(PrexPipeline(1, im, rec.subap_mask, delay, rate, rec.subap_pitch_m, **options))
@@ -249,7 +256,7 @@ def replay(
         estimates = [p.fit_history[k][1][0] for p in pipelines]
         states = [p.fit_history[k][2] for p in pipelines]
         history.append((t_fit - t0, estimates, states))
-    default_start = (window + pipelines[0].every_frames) / rate + FADE_S
+    default_start = (window + pipelines[0].every_frames + pipelines[0].fit_delay_frames) / rate + FADE_S
     start = default_start if start_s is None else float(start_s)
     if not 0.0 <= start < time_s[-1]:
         raise ValueError(f"--start-s {start:g}: outside the {time_s[-1]:.3g} s recorded")
@@ -388,7 +395,9 @@ def run(args: argparse.Namespace) -> int:
     if len(set(args.files)) != len(args.files):
         raise ValueError(f"FILE: a file is given twice: {' '.join(args.files)}")
     records = [read_telemetry(f) for f in args.files]
-    result = replay(records, args.files, start_s=args.start_s, progress=_progress("replay"))
+    options = {} if args.fit_delay_s is None else {"fit_delay_s": args.fit_delay_s}
+    result = replay(records, args.files, start_s=args.start_s, pipeline_options=options,
+                    progress=_progress("replay"))
     print(file=sys.stderr)
     comparisons = compare_replay(result)
     figures: list[Path] = []

@@ -62,10 +62,7 @@ def run(args: argparse.Namespace) -> int:
     previous = signal.signal(signal.SIGINT, interrupt)
     signal.signal(signal.SIGTERM, interrupt)
     try:
-        with ControllerNode(config, ctl.mode, ctl.woofer_gain, ctl.crossover_hz,
-                            pipeline_options={"wind_window_s": ctl.wind_window_s,
-                                              "wind_every_s": ctl.wind_every_s},
-                            record=False) as node:
+        with ControllerNode(config, ctl.mode, ctl.woofer_gain, ctl.crossover_hz, record=False) as node:
             print(f"prex run: {config.name}, mode {ctl.mode}, telemetry {config.links.telemetry_endpoint}, "
                   f"actuator {config.links.actuator}", file=sys.stderr)
             node.wait_ready(timeout_s=config.links.request_timeout_s * config.links.request_retries + 5.0)
