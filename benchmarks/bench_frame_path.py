@@ -226,6 +226,8 @@ def bench_send(kind: str, n_lines: int, n_frames: int, transport: str) -> dict[s
                     late[0] += 1
                     i = -1
                 time.sleep(100e-6)
+                if node is not None:  # over ipc or tcp the command may reach the node only now
+                    node.poll(now[0])
                 act.poll_status(0.0, now_s=now[0])
 
     try:

@@ -11,6 +11,7 @@ Run::
     python benchmarks/bench_links.py floor      [--seconds 10] [--telescopes 2 4] [--transport tcp]
     python benchmarks/bench_links.py ... [--wait-load 1.2] [--json out.json] [--frames per_frame.npz]
     python benchmarks/bench_links.py latency ... [--fit-runner process|inline] [--busy-poll]
+    python benchmarks/bench_links.py floor ... [--busy-poll]
 
 1. ``latency``: config rates (AO 500 Hz), 2 UTs (the woofer needs two) and 4 UTs. Per AO frame
    set: wall-clock publish (``PlantRun.publish_ns``) -> receipt of the answer at the emulated
@@ -477,12 +478,14 @@ def _floor_plant(config: Config, rounds: int, out_path: str) -> None:
         ctx.term()
 
 
-def run_floor(config: Config, seconds: float, transport: str = "tcp") -> dict[str, Any]:
+def run_floor(config: Config, seconds: float, transport: str = "tcp", busy_poll: bool = False) -> dict[str, Any]:
     """The wire's floor of publish -> command: a two-process echo over the run's sockets, s.
 
     One round: the child publishes one AO-sized message per telescope; this process, on
     the last one, sends one 29-byte message per delay line; the child times the round trip.
-    Paced at the AO rate, as the real loop (every wake-up is a cold one).
+    Paced at the AO rate, as the real loop (every wake-up is a cold one). With ``busy_poll``
+    this process spins on its socket instead of sleeping in poll, as the controller does with
+    ``links.busy_poll``: the wake-up on this side is gone, the child's remains.
     """
     from drivers.zmq_security import secure_client
     from hil_sim.hil_node import link_security
@@ -510,9 +513,15 @@ def run_floor(config: Config, seconds: float, transport: str = "tcp") -> dict[st
             sub.setsockopt(zmq.SUBSCRIBE, b"ao/")
             seen = 0
             while proc.is_alive():
-                if not sub.poll(100):
+                if busy_poll:
+                    try:
+                        topic = sub.recv_multipart(zmq.NOBLOCK)[0]
+                    except zmq.Again:
+                        continue
+                elif not sub.poll(100):
                     continue
-                topic = sub.recv_multipart()[0]
+                else:
+                    topic = sub.recv_multipart()[0]
                 if topic == b"ao/end":
                     break
                 seen += 1
@@ -528,7 +537,8 @@ def run_floor(config: Config, seconds: float, transport: str = "tcp") -> dict[st
             raise RuntimeError(f"the floor's child process failed (exit code {proc.exitcode})")
         rtt = np.load(out_path)
     return {"setup": {"telescopes": n_tel, "frame_rate_hz": config.ao.frame_rate_hz, "seconds": seconds,
-                      "transport": transport + (" + CURVE" if transport == "tcp" else ""), "source": "echo"},
+                      "transport": transport + (" + CURVE" if transport == "tcp" else ""), "source": "echo",
+                      "busy_poll": busy_poll},
             "round_trip_us": _quantiles_us(rtt[rtt > 0]), "lost_rounds": int(np.sum(rtt < 0)),
             "load_average": {"before": list(load_before), "after": list(os.getloadavg())}}
 
@@ -636,7 +646,8 @@ def run_links(config: Config, seconds: float, *, transport: str = "tcp", source:
             node.run(should_stop=should_stop)
             rtc_counters = node.rtc.counters()
             actuator_counters = node.actuator.counters()
-            fits = {"durations_s": node.pipeline.fit_durations_s, "waits_s": node.pipeline.fit_waits_s,
+            fits = {"durations_s": node.pipeline.fit_durations_s, "count": node.pipeline.fit_count,
+                    "wait_max_s": node.pipeline.longest_fit_wait_s,
                     "runner": node.pipeline.fit_runner.kind, "fallbacks": node.pipeline.fit_runner.fallbacks}
         finally:
             if node is not None:
@@ -795,12 +806,16 @@ def _analyse(config: Config, seconds: float, side: dict, probe: ControllerProbe,
 
 
 def _fit_figures(fits: dict) -> dict[str, Any]:
-    """Wind fits: where they ran, how long they took, how long the frame path waited for them."""
-    durations, waits = np.asarray(fits["durations_s"]), np.asarray(fits["waits_s"])
-    return {"runner": fits["runner"], "n": int(durations.size), "fallbacks": int(fits["fallbacks"]),
+    """Wind fits: where they ran, how long they took, how long the frame path waited for them.
+
+    The durations are those the production node keeps (its last ``FIT_HISTORY_UNRECORDED``);
+    the count and the longest wait cover the whole run.
+    """
+    durations = np.asarray(fits["durations_s"])
+    return {"runner": fits["runner"], "n": int(fits["count"]), "fallbacks": int(fits["fallbacks"]),
             "median_ms": float(np.median(durations) * 1e3) if durations.size else None,
             "max_ms": float(durations.max() * 1e3) if durations.size else None,
-            "wait_max_ms": float(waits.max() * 1e3) if waits.size else None}
+            "wait_max_ms": float(fits["wait_max_s"] * 1e3)}
 
 
 def format_table(results: list[dict[str, Any]]) -> str:
@@ -890,9 +905,10 @@ def main(argv: list[str] | None = None) -> None:
         for n in args.telescopes or [2, 4]:
             if args.wait_load is not None:
                 _wait_for_quiet(args.wait_load, timeout_s=600.0)
-            f = run_floor(bench_config(n, seconds), seconds, args.transport or "tcp")
+            f = run_floor(bench_config(n, seconds), seconds, args.transport or "tcp", busy_poll=args.busy_poll)
             q, la = f["round_trip_us"], f["load_average"]
-            print(f"{n} UT {f['setup']['frame_rate_hz']:.0f} Hz {f['setup']['transport']} echo: round trip "
+            busy = " (busy-polling)" if args.busy_poll else ""
+            print(f"{n} UT {f['setup']['frame_rate_hz']:.0f} Hz {f['setup']['transport']} echo{busy}: round trip "
                   f"p50 {q['p50']:.0f} us, p90 {q['p90']:.0f}, p99 {q['p99']:.0f}, max {q['max']:.0f} "
                   f"({q['n']} rounds, {f['lost_rounds']} lost); load {la['before'][0]:.2f} -> {la['after'][0]:.2f}",
                   flush=True)

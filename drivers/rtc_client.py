@@ -109,6 +109,12 @@ class RTCClient:
         A separate PUB of FT measurements; by default they come on the telemetry socket.
     max_pending_sets : int, default 64
         Incomplete sets kept waiting for their last frames.
+    receive_queue_messages : int, default 20000
+        Messages ZeroMQ queues on the receiving side before it drops (the SUB's ``RCVHWM``;
+        ZeroMQ's default is 1000): 5 s of 4 telescopes at 1 kHz, ~20 MB at most of 40x40
+        frames. P-REx integrates every frame's increment, so a controller that was held up
+        (a descheduled process) works off its backlog rather than losing frames, which
+        would show as ``gaps``.
 
     Attributes
     ----------
@@ -141,6 +147,7 @@ class RTCClient:
         request_retries: int = 3,
         fringe_endpoint: str | None = None,
         max_pending_sets: int = 64,
+        receive_queue_messages: int = 20_000,
     ) -> None:
         names = list(telescopes)
         if not names:
@@ -158,6 +165,9 @@ class RTCClient:
             raise ValueError(f"request_retries must be >= 1, got {request_retries!r}")
         if int(max_pending_sets) < 1:
             raise ValueError(f"max_pending_sets must be >= 1, got {max_pending_sets!r}")
+        if isinstance(receive_queue_messages, bool) or int(receive_queue_messages) < 1:
+            raise ValueError(f"receive_queue_messages must be >= 1, got {receive_queue_messages!r}")
+        self.receive_queue_messages = int(receive_queue_messages)
         self.telescopes = tuple(names)
         #: Baselines of the FT messages: the pairs (i < j) of the telescopes.
         self.n_baselines = len(names) * (len(names) - 1) // 2
@@ -341,6 +351,7 @@ class RTCClient:
         s = self._ctx.socket(zmq.SUB)
         s.linger = 0
         try:
+            s.rcvhwm = self.receive_queue_messages  # before connect: it sizes the pipe
             for topic in topics:
                 s.subscribe(topic)
             secure_client(s, endpoint, self.security)

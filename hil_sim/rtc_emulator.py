@@ -46,6 +46,8 @@ __all__ = ["EmulatedRTC"]
 
 _AO_PREFIX = b"ao/"
 _STATIC_POLL_MS = 50  # static server thread: how often it checks for its stop request
+#: Telemetry messages queued per subscriber before the PUB drops (``SNDHWM``; ZeroMQ default 1000).
+SEND_QUEUE_MESSAGES = 20_000
 
 
 class EmulatedRTC:
@@ -123,6 +125,9 @@ class EmulatedRTC:
                 self._auth = start_authenticator(self._ctx, security)
             self._pub = self._socket(zmq.XPUB)
             self._pub.setsockopt(zmq.XPUB_VERBOSE, 1)  # see every subscriber, not the first only
+            # As the RTC client's receive queue (ZeroMQ's default 1000 messages is 0.25 s of
+            # 4 telescopes at 1 kHz): a subscriber that was held up gets its backlog.
+            self._pub.sndhwm = SEND_QUEUE_MESSAGES
             self._telemetry_ep = self._bind(self._pub, telemetry_endpoint, security)
             self._rep = self._socket(zmq.REP)
             self._static_ep = self._bind(self._rep, static_endpoint, security)

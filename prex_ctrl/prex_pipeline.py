@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -161,6 +162,11 @@ class PrexPipeline:
         ``"process"`` call :meth:`close` (or use ``with``) to stop the worker.
     fit_runner_options : dict, optional
         Further keyword arguments of the runner (``timeout_s``, ``nice``, ...).
+    fit_history_limit : int or None, default None
+        Wind updates kept in :attr:`fit_history`, :attr:`fit_durations_s` and
+        :attr:`fit_waits_s`, the latest ones; None keeps all (a finite run that reports them).
+        A loop that runs for hours needs a bound: an update of 4 telescopes with its lag fits
+        holds ~30 kB.
     lead_frames : float, default 0
         Prediction horizon ``L`` of the output pistons, AO frames: ``P[n] + L dP[n]`` (a linear
         extrapolation of frozen flow) to make up for the latency between the AO frame and the
@@ -193,6 +199,7 @@ class PrexPipeline:
         fit_delay_s: float = 0.0,
         fit_runner: str = "inline",
         fit_runner_options: dict | None = None,
+        fit_history_limit: int | None = None,
     ) -> None:
         if isinstance(n_telescopes, bool) or not isinstance(n_telescopes, (int, np.integer)) or n_telescopes < 1:
             raise ValueError(f"n_telescopes must be a positive integer, got {n_telescopes!r}")
@@ -233,6 +240,11 @@ class PrexPipeline:
         if self._delay >= self._every:
             raise ValueError(f"fit_delay_s = {fit_delay_s} s ({self._delay} frames) must be shorter than "
                              f"wind_every_s ({self._every} frames): one fit at a time")
+        if fit_history_limit is not None and (isinstance(fit_history_limit, bool)
+                                              or not isinstance(fit_history_limit, (int, np.integer))
+                                              or fit_history_limit < 1):
+            raise ValueError(f"fit_history_limit must be None or an integer >= 1, got {fit_history_limit!r}")
+        self._fit_history_limit = None if fit_history_limit is None else int(fit_history_limit)
         self._kalman_options = dict(kalman_options or {})
         self._sigma_floor = float(sigma_floor_m_s)
         self._wind_options = dict(wind_options or {})
@@ -288,7 +300,8 @@ class PrexPipeline:
 
     @property
     def fit_history(self) -> list[tuple[float, list[WindEstimate], WindState | None]]:
-        """(time, estimates, aggregated state) of every wind update since :meth:`reset`."""
+        """(time, estimates, aggregated state) of every wind update since :meth:`reset`
+        (the latest ``fit_history_limit``)."""
         return list(self._history)
 
     @property
@@ -300,6 +313,16 @@ class PrexPipeline:
     def fit_waits_s(self) -> NDArray[np.float64]:
         """Time the frame path waited for each wind fit's result, s (0 inline: see durations)."""
         return np.array(self._fit_waits)
+
+    @property
+    def fit_count(self) -> int:
+        """Wind updates since :meth:`reset`, all of them (``fit_history`` may keep fewer)."""
+        return self._fit_count
+
+    @property
+    def longest_fit_wait_s(self) -> float:
+        """Longest wait of the frame path for a wind fit since :meth:`reset`, s."""
+        return self._longest_fit_wait
 
     @property
     def fit_delay_frames(self) -> int:
@@ -332,9 +355,12 @@ class PrexPipeline:
         self._estimates: list[WindEstimate | None] = [None] * self._n_tel
         self._quality: str | None = None
         self._state: WindState | None = None
-        self._history: list = []
-        self._fit_durations: list[float] = []
-        self._fit_waits: list[float] = []
+        limit = self._fit_history_limit
+        self._history: deque = deque(maxlen=limit)
+        self._fit_durations: deque[float] = deque(maxlen=limit)
+        self._fit_waits: deque[float] = deque(maxlen=limit)
+        self._fit_count = 0
+        self._longest_fit_wait = 0.0
         self._predictor.reset()
 
     def close(self) -> None:
@@ -450,3 +476,5 @@ class PrexPipeline:
         self._history.append((now, list(self._estimates), self._state))
         self._fit_durations.append(result.compute_s + time.perf_counter() - t0)
         self._fit_waits.append(result.wait_s)
+        self._fit_count += 1
+        self._longest_fit_wait = max(self._longest_fit_wait, result.wait_s)

@@ -24,6 +24,7 @@ from drivers.telemetry_wire import StaticData, encode_ao_frame
 from drivers.zmq_security import LinkSecurity, create_keys
 from hil_sim.message_faults import MessageFaults
 from hil_sim.plant import HILPlant
+from hil_sim import rtc_emulator
 from hil_sim.rtc_emulator import EmulatedRTC
 from prex_ctrl.config import load_config
 
@@ -312,6 +313,31 @@ def test_dead_telescope_cannot_grow_the_pending_sets(link):
     assert client.pending_sets == 8
     assert client.ledgers["A"].dropped == {"incomplete set": 32}
     assert client.ledgers["A"].used == 8
+
+
+@pytest.mark.parametrize("zmq_default", [False, True])
+def test_a_held_up_client_gets_its_backlog_within_the_queues(link, monkeypatch, zmq_default):
+    # 6000 messages (3000 sets) published while the client reads nothing: 1.5 s of 2
+    # telescopes at 2 kHz. The project's queues keep them all; with ZeroMQ's default 1000 on
+    # both sides the newest sets are lost, and the next set that gets through shows them as
+    # gaps in the ledgers.
+    if zmq_default:
+        monkeypatch.setattr(rtc_emulator, "SEND_QUEUE_MESSAGES", 1000)
+    rtc, client = link(client_kwargs={"receive_queue_messages": 1000} if zmq_default else {})
+    n_sets = 3000
+    for counter in range(n_sets + 1):
+        if counter == n_sets:  # the backlog is read: one more set
+            drain(client, 0.5, got := [])
+        for name in NAMES:
+            rtc.publish_frame(name, counter, 0, *frame_arrays(counter))
+    drain(client, 0.5, last := [])
+    counters = [s.frame_counter for s in got + last if isinstance(s, FrameSet)]
+    lost = [client.gaps[name] for name in NAMES]
+    if zmq_default:
+        assert counters[-1] == n_sets and len(counters) < n_sets
+        assert lost == [n_sets + 1 - len(counters)] * 2
+    else:
+        assert counters == list(range(n_sets + 1)) and lost == [0, 0]
 
 
 def test_fringe_measurements_on_their_own_endpoint(link):

@@ -91,6 +91,22 @@ def test_zero_delay_applies_in_the_frame_that_completes_the_window(telemetry):
     assert fitted == [499, 749]
 
 
+def test_a_bounded_fit_history_keeps_the_latest_updates(telemetry, inline_run):
+    _, plant, res, cmd = telemetry
+    _, _, history = inline_run
+    with make_pipeline(plant, wind_window_s=WINDOW_S, wind_every_s=EVERY_S, fit_delay_s=DELAY_S,
+                       fit_history_limit=2) as pipe:
+        _run(pipe, res, cmd)
+        kept = pipe.fit_history
+        assert [t for t, _, _ in kept] == [t for t, _, _ in history[-2:]]
+        assert len(pipe.fit_durations_s) == len(pipe.fit_waits_s) == 2
+        assert pipe.fit_count == len(history) == 3  # the count covers the run
+        assert pipe.longest_fit_wait_s == 0.0  # inline: the fit is computed, not waited for
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="fit_history_limit"):
+            make_pipeline(plant, fit_history_limit=bad)
+
+
 def test_a_killed_worker_is_replaced_by_inline_fits(telemetry, inline_run):
     _, plant, res, cmd = telemetry
     with _pipeline(plant, "process") as pipe:

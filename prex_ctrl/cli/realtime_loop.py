@@ -44,6 +44,8 @@ from prex_ctrl.subaperture_geometry import wind_fit_inputs
 from prex_ctrl.wind_fit_runner import warm_up_slopes
 
 PROTOCOL = "prex-wire 1"
+#: Wind updates the pipeline keeps when the node does not record (one a second: the last 10 s; the status stream carries each).
+FIT_HISTORY_UNRECORDED = 10
 
 
 @dataclass
@@ -76,8 +78,9 @@ class ControllerNode:
     context : zmq.Context, optional
         ZeroMQ context (default: a new one, terminated on close).
     record : bool
-        Keep the per-frame :class:`ControllerLog` (HIL runs); off for the production loop,
-        whose memory must stay flat over a night.
+        Keep the per-frame :class:`ControllerLog` and every wind update (HIL runs); off for the
+        production loop, whose memory must stay flat over a night: it keeps the last
+        :data:`FIT_HISTORY_UNRECORDED` wind updates.
     """
 
     def __init__(self, config: Config, mode: str, woofer_gain: float, crossover_hz: float, *,
@@ -119,7 +122,8 @@ class ControllerNode:
                              f"{config.ao.frame_rate_hz} Hz")
         self.slope_units = ref.slope_units
         tel = config.telescope
-        options = {**pipeline_settings(config.controller), **(pipeline_options or {})}
+        options = {**pipeline_settings(config.controller),
+                   "fit_history_limit": None if record else FIT_HISTORY_UNRECORDED, **(pipeline_options or {})}
         runner = options.pop("fit_runner", config.controller.wind_fit_runner)
         options["wind_options"] = {**wind_fit_inputs(ref.subap_mask, tel.diameter_m, tel.central_obstruction_m),
                                    **options.get("wind_options", {})}
@@ -326,11 +330,11 @@ class ControllerNode:
 
     def wind_fit_counters(self) -> dict:
         """Where the wind fits ran, how many, how many fell back inline, the longest wait (s)."""
-        runner = self.pipeline.fit_runner
-        waits = self.pipeline.fit_waits_s
-        return {"runner": runner.kind, "fits": int(waits.size), "fallbacks": int(runner.fallbacks),
+        pipeline = self.pipeline
+        runner = pipeline.fit_runner
+        return {"runner": runner.kind, "fits": pipeline.fit_count, "fallbacks": int(runner.fallbacks),
                 "fallback reasons": list(getattr(runner, "fallback_reasons", []))[-3:],
-                "longest wait s": float(waits.max()) if waits.size else 0.0}
+                "longest wait s": pipeline.longest_fit_wait_s}
 
     def _publish_status(self) -> None:
         import zmq
