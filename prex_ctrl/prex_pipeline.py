@@ -40,6 +40,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from prex_ctrl.arguments import positive_finite
@@ -118,6 +119,36 @@ def majority_quality(qualities: list[str]) -> str:
         return QUALITY_OK
     others = [q for q in qualities if q != QUALITY_OK]
     return max(dict.fromkeys(others), key=others.count)
+
+
+
+@njit(cache=True, nogil=True)
+def _pol_and_tip_tilt(res_flat, applied, im_t, take, pol, ring_slot, tt):  # pragma: no cover - numba
+    """POL slopes and global tip/tilt of one frame of every telescope, written in place.
+
+    ``pol[t, j] = res_flat[t, take[j]] + sum_a applied[t, a] im_t[a, j]`` (Perera et al. 2021,
+    eq. 1: residual plus the interaction matrix times the commands applied), copied to
+    ``ring_slot``; ``tt[t] = (mean x, mean y)`` of ``pol[t]`` over its V x- and V y-slopes, NaN
+    slopes left out (``nanmean``); 0 where the mean is not finite (no slope left, or an inf).
+    """
+    nt, two_v = pol.shape
+    v = two_v // 2
+    na = applied.shape[1]
+    for t in range(nt):
+        for axis in range(2):
+            total = 0.0
+            used = 0
+            for j in range(axis * v, (axis + 1) * v):
+                value = res_flat[t, take[j]]
+                for a in range(na):
+                    value += applied[t, a] * im_t[a, j]
+                pol[t, j] = value
+                ring_slot[t, j] = value
+                if not np.isnan(value):
+                    total += value
+                    used += 1
+            mean = total / used if used else np.nan
+            tt[t, axis] = mean if np.isfinite(mean) else 0.0
 
 
 class PrexPipeline:
@@ -348,7 +379,6 @@ class PrexPipeline:
         self._count = 0
         self._since_fit = 0
         self._pol = np.zeros((self._n_tel, 2 * self._v))
-        self._dm = np.zeros((self._n_tel, 2 * self._v))
         self._tt = np.zeros((self._n_tel, 2))
         self._wind = np.zeros((self._n_tel, 2))
         self._kalman = [WindKalman(**self._kalman_options) for _ in range(self._n_tel)]
@@ -403,23 +433,15 @@ class PrexPipeline:
         else:
             if count == 0:
                 self._cmd_ring[:] = cmd  # V[0] stands in for V[-k .. -1] (PolSlopeReconstructor "first")
-            slot = count % k
-            applied = self._cmd_ring[slot].copy()
-            self._cmd_ring[slot] = cmd
-        # POL of all telescopes: one (n_tel, A) @ (A, 2V) product.
-        np.matmul(applied, self._im_t, out=self._dm)
-        np.add(res.reshape(nt, 2 * n * n)[:, self._take], self._dm, out=self._pol)
+            applied = self._cmd_ring[count % k]  # V[n - k]: read by the kernel before V[n] replaces it
         ring = self._runner.ring
-        ring[:, count % ring.shape[1], :] = self._pol
-        v = self._v
         tt = self._tt
-        tt[:, 0] = self._pol[:, :v].mean(axis=1)
-        tt[:, 1] = self._pol[:, v:].mean(axis=1)
-        if not np.isfinite(tt).all():  # a NaN subaperture: leave it out of that frame's mean
-            with np.errstate(invalid="ignore"):
-                tt[:, 0] = np.nanmean(self._pol[:, :v], axis=1)
-                tt[:, 1] = np.nanmean(self._pol[:, v:], axis=1)
-            tt[~np.isfinite(tt)] = 0.0
+        # One compiled call instead of ~10 numpy ones: the loop wakes from a sleep for every frame,
+        # and after a wake-up each interpreted call costs several times its warm price.
+        _pol_and_tip_tilt(res.reshape(nt, 2 * n * n), applied, self._im_t, self._take,
+                          self._pol, ring[:, count % ring.shape[1], :], tt)
+        if k:
+            self._cmd_ring[count % k] = cmd
         self._count = count + 1
         self._since_fit += 1
         if self._count >= self._window and self._since_fit >= self._every:
