@@ -2,7 +2,7 @@
 
 Per AO frame ``n`` and telescope ``i`` (Perera et al. 2021, secs. 2-4)::
 
-    S_pol[n]  = S_res[n] + IM @ V[n - k]             POL slopes (eq. 1), the 4 telescopes in one product
+    S_pol[n]  = S_res[n] + IM @ V[n - k]             POL slopes (eq. 1), all telescopes in one compiled call
     tt[n]     = mean over the valid subapertures     global tip/tilt (sec. 3)
     ring      <- S_pol[n]                            the last ``wind_window_s`` of POL frames
     every ``wind_every_s`` (once the ring is full), on the window ending at frame n:
@@ -121,15 +121,15 @@ def majority_quality(qualities: list[str]) -> str:
     return max(dict.fromkeys(others), key=others.count)
 
 
-
 @njit(cache=True, nogil=True)
-def _pol_and_tip_tilt(res_flat, applied, im_t, take, pol, ring_slot, tt):  # pragma: no cover - numba
+def _pol_and_tip_tilt(res_flat, applied, im_t, take, pol, tt):  # pragma: no cover - numba
     """POL slopes and global tip/tilt of one frame of every telescope, written in place.
 
     ``pol[t, j] = res_flat[t, take[j]] + sum_a applied[t, a] im_t[a, j]`` (Perera et al. 2021,
-    eq. 1: residual plus the interaction matrix times the commands applied), copied to
-    ``ring_slot``; ``tt[t] = (mean x, mean y)`` of ``pol[t]`` over its V x- and V y-slopes, NaN
-    slopes left out (``nanmean``); 0 where the mean is not finite (no slope left, or an inf).
+    eq. 1: residual plus the interaction matrix times the commands applied), into the POL
+    ring's slot of this frame; ``tt[t] = (mean x, mean y)`` of ``pol[t]`` over its V x- and V
+    y-slopes, NaN slopes left out (``nanmean``); 0 where the mean is not finite (no slope left,
+    or an inf).
     """
     nt, two_v = pol.shape
     v = two_v // 2
@@ -143,7 +143,6 @@ def _pol_and_tip_tilt(res_flat, applied, im_t, take, pol, ring_slot, tt):  # pra
                 for a in range(na):
                     value += applied[t, a] * im_t[a, j]
                 pol[t, j] = value
-                ring_slot[t, j] = value
                 if not np.isnan(value):
                     total += value
                     used += 1
@@ -378,7 +377,6 @@ class PrexPipeline:
         self._pending: tuple[int, int, float] | None = None  # (ticket, frames at apply, window end time)
         self._count = 0
         self._since_fit = 0
-        self._pol = np.zeros((self._n_tel, 2 * self._v))
         self._tt = np.zeros((self._n_tel, 2))
         self._wind = np.zeros((self._n_tel, 2))
         self._kalman = [WindKalman(**self._kalman_options) for _ in range(self._n_tel)]
@@ -439,7 +437,7 @@ class PrexPipeline:
         # One compiled call instead of ~10 numpy ones: the loop wakes from a sleep for every frame,
         # and after a wake-up each interpreted call costs several times its warm price.
         _pol_and_tip_tilt(res.reshape(nt, 2 * n * n), applied, self._im_t, self._take,
-                          self._pol, ring[:, count % ring.shape[1], :], tt)
+                          ring[:, count % ring.shape[1], :], tt)
         if k:
             self._cmd_ring[count % k] = cmd
         self._count = count + 1
