@@ -302,8 +302,9 @@ class PlantNode:
         See the module docstring.
     answer_timeout_s : float
         Lock-step: longest wait for the controller's answer to one AO frame, s.
-    start_timeout_s : float
-        Longest wait for the controller to subscribe and to reach every delay line, s.
+    start_timeout_s : float, optional
+        Longest wait for the controller to subscribe and to reach every delay line, s;
+        default ``config.links.start_timeout_s``.
     give_up_s : float
         Lock-step: frames unanswered for this long (wall time) end the run with an error.
     rtc_options : dict, optional
@@ -314,7 +315,7 @@ class PlantNode:
     """
 
     def __init__(self, config: Config, seed: int | None = None, *, pacing: Pacing = "lockstep",
-                 answer_timeout_s: float = 2.0, start_timeout_s: float = 30.0, give_up_s: float = 30.0,
+                 answer_timeout_s: float = 2.0, start_timeout_s: float | None = None, give_up_s: float = 30.0,
                  rtc_options: dict | None = None,
                  node_faults: Callable[[Any, float], None] | None = None) -> None:
         if pacing not in ("lockstep", "realtime"):
@@ -323,7 +324,8 @@ class PlantNode:
         self.pacing = pacing
         self.answer_timeout_s = float(answer_timeout_s)
         self.give_up_s = float(give_up_s)
-        self.start_timeout_s = float(start_timeout_s)
+        self.start_timeout_s = float(config.links.start_timeout_s if start_timeout_s is None
+                                     else start_timeout_s)
         self.node_faults = node_faults
         self.plant = HILPlant(config, seed=seed)
         security = link_security(config)
@@ -354,8 +356,8 @@ class PlantNode:
             if self.rtc.has_subscriber() and self.node.all_lines_heard():
                 return
         raise TimeoutError(
-            f"no controller within {self.start_timeout_s} s: subscribed to {self.rtc.endpoints[0]}: "
-            f"{self.rtc.has_subscriber()}, delay lines heard: {self.node.lines_heard()}"
+            f"no controller within {self.start_timeout_s} s (links.start_timeout_s): subscribed to "
+            f"{self.rtc.endpoints[0]}: {self.rtc.has_subscriber()}, delay lines heard: {self.node.lines_heard()}"
         )
 
     # ------------------------------------------------------------------ run

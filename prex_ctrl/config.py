@@ -534,6 +534,11 @@ class LinksConfig:
         The controller spins on its telemetry sockets instead of sleeping in ``poll``: saves
         the wake-up of the frame path (~0.1-0.2 ms a frame on a VM) at the cost of a whole
         core; only with a core to spare (an isolated CPU), never on a shared machine.
+    start_timeout_s : float
+        HIL runs (`prex hil` over the links): the longest the plant process waits for the
+        controller to subscribe and reach every delay line, and the controller for the plant,
+        s. On a fresh install numba compiles the controller's kernels before its first
+        command (measured 21 s on a 2-core VM), so this is generous.
     """
 
     telemetry_endpoint: str = "ipc:///tmp/prex-rtc-telemetry"
@@ -553,6 +558,7 @@ class LinksConfig:
     can: CanBusConfig = field(default_factory=CanBusConfig)
     security: SecurityConfig = field(default_factory=SecurityConfig)
     busy_poll: bool = False
+    start_timeout_s: float = _bounded(1.0, 3600.0, default=120.0)
 
     def check(self, path: str) -> None:
         if self.actuator not in ACTUATOR_BACKENDS:

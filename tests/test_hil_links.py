@@ -7,6 +7,8 @@ resolution; with faults injected the loop must keep running (or reach the docume
 safe state) with the ledgers exact.
 """
 
+import time
+
 import numpy as np
 import pytest
 
@@ -108,3 +110,25 @@ def test_an_actuator_that_stops_answering_puts_the_loop_in_the_safe_state(config
     assert all(line["mode"] == "safe" for line in lines.values())
     # After the alarm the controller commanded nothing more: the node's last setpoints stand.
     _ledger_exact(over.counters)
+
+
+def test_a_controller_slower_to_start_than_links_start_timeout_is_a_clear_error(monkeypatch, capfd):
+    """The plant waits links.start_timeout_s for its controller (a cold numba cache takes tens of s).
+
+    Here the controller's warm-up is made slower than that: the plant gives up naming the
+    key, and the run fails saying the plant exited, instead of each side waiting on its own clock.
+    """
+    from prex_ctrl.cli import realtime_loop
+
+    warm_up = realtime_loop._warm_up
+
+    def slow_warm_up(*args, **kwargs):
+        warm_up(*args, **kwargs)
+        time.sleep(6.0)
+
+    monkeypatch.setattr(realtime_loop, "_warm_up", slow_warm_up)
+    config = load_config(None, overrides={"simulation.duration_s": SECONDS, "array.telescopes": TWO_UTS,
+                                          "links.start_timeout_s": 2.0})
+    with pytest.raises(RuntimeError, match=r"plant process exited .*links\.start_timeout_s = 2\.0 s"):
+        run_over_links(config, "prex+woofer", SECONDS, woofer_gain=GAIN, crossover_hz=0.0)
+    assert "no controller within 2.0 s (links.start_timeout_s)" in capfd.readouterr().err

@@ -31,8 +31,8 @@ TWO_UTS = [{"name": "U1", "x_m": -9.925, "y_m": -20.335}, {"name": "U2", "x_m": 
 TRACK, HOLD = int(Command.TRACK), int(Command.HOLD)
 
 
-def _config(actuator: str, seconds: float):
-    overrides = {
+def _overrides(actuator: str, seconds: float) -> dict:
+    return {
         "simulation.duration_s": seconds, "array.telescopes": TWO_UTS,
         "links.telemetry_endpoint": "tcp://127.0.0.1:*", "links.static_endpoint": "tcp://127.0.0.1:*",
         "links.fringe_endpoint": "tcp://127.0.0.1:*",
@@ -40,7 +40,10 @@ def _config(actuator: str, seconds: float):
         "links.security.curve": False, "links.security.allow_plain": True, "links.actuator": actuator,
         "links.can.interface": "virtual", "links.can.channel": f"arrivals-{uuid.uuid4().hex}",
     }
-    return load_config(None, overrides=overrides)
+
+
+def _config(actuator: str, seconds: float):
+    return load_config(None, overrides=_overrides(actuator, seconds))
 
 
 class ScriptedController(threading.Thread):
@@ -313,3 +316,14 @@ def test_zmq_node_stamps_accepted_commands_at_receipt_and_skips_stale_ones():
         pub.close(0)
         node.close()
         context.term()
+
+
+def test_the_plant_waits_links_start_timeout_for_its_controller_then_names_it():
+    """Nobody answers: the plant gives up after config.links.start_timeout_s, saying so."""
+    config = load_config(None, overrides={**_overrides("zmq", 1.0), "links.start_timeout_s": 1.5})
+    with PlantNode(config) as pn:
+        assert pn.start_timeout_s == 1.5
+        t0 = time.monotonic()
+        with pytest.raises(TimeoutError, match=r"no controller within 1\.5 s \(links\.start_timeout_s\)"):
+            pn.wait_for_controller()
+        assert time.monotonic() - t0 >= 1.5

@@ -107,7 +107,7 @@ def run_over_links(
     transport: Transport = "ipc",
     actuator: str = "zmq",
     pacing: Literal["lockstep", "realtime"] = "lockstep",
-    start_timeout_s: float = 60.0,
+    start_timeout_s: float | None = None,
     record_dir: str | None = None,
     plant_options: dict | None = None,
 ) -> ClosedLoopResult:
@@ -121,8 +121,10 @@ def run_over_links(
         Actuator backend (the plant runs the matching emulated delay-line node).
     pacing : {"lockstep", "realtime"}
         Plant pacing (:mod:`hil_sim.hil_node`).
-    start_timeout_s : float
-        Longest wait for the plant process to come up, s.
+    start_timeout_s : float, optional
+        Longest wait of each side for the other at start-up, s (default
+        ``config.links.start_timeout_s``): the plant for the controller's first commands, the
+        controller for the plant's static data and delay lines.
     record_dir : str, optional
         Write the run's telemetry there (NPZ per telescope, from the plant process).
     plant_options : dict, optional
@@ -149,13 +151,15 @@ def run_over_links(
 
     from hil_sim.hil_node import PlantRun, plant_process_main
 
+    start_timeout_s = float(config.links.start_timeout_s if start_timeout_s is None else start_timeout_s)
     with tempfile.TemporaryDirectory(prefix="prex-hil-") as tmp:
         run_config = private_links(config, Path(tmp), transport, actuator)
         result_path = str(Path(tmp) / "plant.npz")
         ctx = multiprocessing.get_context("spawn")
         plant = ctx.Process(target=plant_process_main, name="prex-hil-plant",
                             args=(run_config, seconds, result_path, seed, record_dir,
-                                  {"pacing": pacing, **(plant_options or {})}), daemon=True)
+                                  {"pacing": pacing, "start_timeout_s": start_timeout_s,
+                                   **(plant_options or {})}), daemon=True)
         plant.start()
         node = None
         t_wall = time.perf_counter()
@@ -235,7 +239,15 @@ def _connect(config: Config, mode: str, woofer_gain: float, crossover_hz: float,
                 raise RuntimeError(f"the plant process exited (code {plant.exitcode}) before serving") from None
             if time.monotonic() > deadline:
                 raise
-    node.wait_ready(timeout_s=max(1.0, deadline - time.monotonic()))
+    try:
+        node.wait_ready(timeout_s=max(1.0, deadline - time.monotonic()), should_stop=lambda: not plant.is_alive())
+    except BaseException:
+        node.close()
+        raise
+    if not plant.is_alive():
+        node.close()
+        raise RuntimeError(f"the plant process exited (code {plant.exitcode}) before the controller reached its "
+                           f"delay lines: it waits links.start_timeout_s = {timeout_s} s (see its traceback above)")
     return node
 
 

@@ -182,10 +182,16 @@ class ControllerNode:
 
     # ------------------------------------------------------------------ start-up
 
-    def wait_ready(self, timeout_s: float = 30.0) -> None:
-        """Hold every delay line until each has answered (the links are up both ways)."""
+    def wait_ready(self, timeout_s: float = 30.0, should_stop: Callable[[], bool] | None = None) -> None:
+        """Hold every delay line until each has answered (the links are up both ways).
+
+        Returns early, lines not all answered, once ``should_stop()`` is true (e.g. the
+        process serving them has exited).
+        """
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
+            if should_stop is not None and should_stop():
+                return
             self.actuator.hold("start-up")
             # Wait for this hold's echo before sending another: a node that is busy (a plant
             # compiling its kernels) must not be flooded, nor the echo chased for ever.
