@@ -12,6 +12,11 @@ telescope, and keeps the ledgers exact: for each telescope
 
 - a frame is accepted if its counter is above the last accepted counter of its telescope;
   equal -> ``duplicate``, lower -> ``stale`` (reordered);
+- except a restart of the RTC: a lower counter with a later timestamp than the last
+  accepted frame (a reordered frame is older), or one at least ``restart_frames`` below
+  it, begins a new stream. The frame is accepted, the telescope's ``restarts`` counted,
+  and the pending sets holding its frames of the old stream are dropped
+  (``incomplete set``); the next completed set carries ``restarted=True``;
 - a set completes when every telescope has its counter; then every pending set with a
   lower counter can never complete and its frames are dropped as ``incomplete set``;
 - at most ``max_pending_sets`` sets wait; the oldest is dropped (``incomplete set``)
@@ -76,11 +81,15 @@ class FrameSet:
         buffers alive, so they stay valid as long as they are referenced.
     timestamp_ns : int
         The latest of the frames' timestamps, ns.
+    restarted : bool
+        The first set completed since a telescope's stream restarted (an RTC restart: the
+        counter began again); its counter is not comparable with the sets before it.
     """
 
     frame_counter: int
     frames: dict[str, AOWireFrame]
     timestamp_ns: int
+    restarted: bool = False
 
 
 class RTCClient:
@@ -115,6 +124,10 @@ class RTCClient:
         frames. P-REx integrates every frame's increment, so a controller that was held up
         (a descheduled process) works off its backlog rather than losing frames, which
         would show as ``gaps``.
+    restart_frames : int, default 1000
+        A counter this far or further below the last accepted one of its telescope is an
+        RTC restart whatever its timestamp: ZeroMQ never reorders that far (1 s at 1 kHz),
+        and an RTC whose clock is not UTC (an emulator on simulated time) still restarts.
 
     Attributes
     ----------
@@ -127,6 +140,8 @@ class RTCClient:
         Frame counters skipped per telescope: the sum of ``counter - last - 1`` over
         accepted frames (counted from the first frame; reordered frames show as a gap
         and then as ``stale``).
+    restarts : dict of str to int
+        Stream restarts per telescope (see the module docstring).
 
     Notes
     -----
@@ -148,6 +163,7 @@ class RTCClient:
         fringe_endpoint: str | None = None,
         max_pending_sets: int = 64,
         receive_queue_messages: int = 20_000,
+        restart_frames: int = 1000,
     ) -> None:
         names = list(telescopes)
         if not names:
@@ -168,6 +184,9 @@ class RTCClient:
         if isinstance(receive_queue_messages, bool) or int(receive_queue_messages) < 1:
             raise ValueError(f"receive_queue_messages must be >= 1, got {receive_queue_messages!r}")
         self.receive_queue_messages = int(receive_queue_messages)
+        if isinstance(restart_frames, bool) or int(restart_frames) < 2:
+            raise ValueError(f"restart_frames must be >= 2 frames, got {restart_frames!r}")
+        self.restart_frames = int(restart_frames)
         self.telescopes = tuple(names)
         #: Baselines of the FT messages: the pairs (i < j) of the telescopes.
         self.n_baselines = len(names) * (len(names) - 1) // 2
@@ -186,6 +205,9 @@ class RTCClient:
         self.gaps: dict[str, int] = {name: 0 for name in names}
         self._by_topic = {_AO_PREFIX + name.encode("ascii"): name for name in names}
         self._last: dict[str, int | None] = {name: None for name in names}
+        self._last_ns: dict[str, int] = {name: 0 for name in names}
+        self.restarts: dict[str, int] = {name: 0 for name in names}
+        self._restarted = False  # a restart not yet reported by a completed set
         # FT exposures are counted like AO frames: a duplicate applied twice would double a
         # woofer step, a reordered one would apply an old error.
         self._last_fringe: int | None = None
@@ -264,13 +286,13 @@ class RTCClient:
         Returns
         -------
         dict
-            Per telescope ``{"received", "used", "dropped": {reason: n}, "gaps"}``; the same
+            Per telescope ``{"received", "used", "dropped": {reason: n}, "gaps", "restarts"}``; the same
             (without gaps) under `OTHER_TOPICS` and `FRINGE_TRACKER`; and ``"frame sets"``:
             ``{"completed", "incomplete", "pending"}``.
         """
         out: dict[str, Any] = {}
         for name in self.telescopes:
-            out[name] = {**self.ledgers[name].as_dict(), "gaps": self.gaps[name]}
+            out[name] = {**self.ledgers[name].as_dict(), "gaps": self.gaps[name], "restarts": self.restarts[name]}
         out[OTHER_TOPICS] = self.ledgers[OTHER_TOPICS].as_dict()
         out[FRINGE_TRACKER] = {**self.ledgers[FRINGE_TRACKER].as_dict(), "gaps": self.fringe_gaps}
         out["frame sets"] = {
@@ -441,11 +463,14 @@ class RTCClient:
         n = frame.counter
         last = self._last[name]
         if last is not None and n <= last:
-            self.ledgers[name].reject("duplicate" if n == last else "stale")
-            return None
-        if last is not None and n > last + 1:
+            if n == last or (frame.timestamp_ns <= self._last_ns[name] and n > last - self.restart_frames):
+                self.ledgers[name].reject("duplicate" if n == last else "stale")
+                return None
+            self._restart(name)
+        elif last is not None and n > last + 1:
             self.gaps[name] += n - last - 1
         self._last[name] = n
+        self._last_ns[name] = frame.timestamp_ns
         all_pending = self._pending
         pending = all_pending.get(n)
         if pending is None:
@@ -461,13 +486,21 @@ class RTCClient:
                 self._abandon(older)
         self._sets_completed += 1
         self._last_set_s = time.monotonic()
+        restarted, self._restarted = self._restarted, False
         frames = {}
         latest_ns = None
         for t in self.telescopes:  # configuration order, and the latest timestamp on the way
             f = frames[t] = pending[t]
             if latest_ns is None or f.timestamp_ns > latest_ns:
                 latest_ns = f.timestamp_ns
-        return FrameSet(n, frames, latest_ns)
+        return FrameSet(n, frames, latest_ns, restarted)
+
+    def _restart(self, name: str) -> None:
+        """``name``'s stream began again: its old frames can complete no set any more."""
+        self.restarts[name] += 1
+        self._restarted = True
+        for counter in [c for c, pending in self._pending.items() if name in pending]:
+            self._abandon(counter)
 
     def _abandon(self, counter: int) -> None:
         """Drop a set that can no longer complete; its frames go to ``incomplete set``."""

@@ -498,7 +498,7 @@ class PlantNode:
             list(rtc.faults.values()) if isinstance(rtc.faults, dict) else [rtc.faults])
         return {
             "rtc": {"published": {k.decode(): v for k, v in rtc.published.items()},
-                    "static_requests": dict(rtc.static_requests),
+                    "static_requests": dict(rtc.static_requests), "restarts": rtc.restarts,
                     "injected": [dict(f.log) for f in faults]},
             "node": self.node.counters(),
         }

@@ -11,7 +11,9 @@ which sidesteps ZeroMQ's slow-joiner loss.
 
 What it does not model: the RTC's own timing (messages go out when the caller publishes),
 send-side queue overflow policies other than ZeroMQ's (PUB drops at the high-water mark),
-and the static data changing during a run.
+and the static data changing during a run (a restart with other static data is a new
+emulator on the same endpoints). A restart (``restarts_at_s``) only starts the counter again:
+the sockets stay bound.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -73,6 +75,11 @@ class EmulatedRTC:
         Wire dtype of slopes and commands (float32 or float64).
     fringe_endpoint : str, optional
         If given, FT measurements go out on a PUB bound there instead of the telemetry XPUB.
+    restarts_at_s : sequence of float, optional
+        The RTC restarts at these times (s, on the clock of the faults): from the first AO
+        frame published at or after each, its frame counter begins again at 0. The
+        timestamps run on, as a real RTC's UTC clock does; pair it with a
+        `MessageFaults` stall for the time the RTC is down.
 
     Notes
     -----
@@ -91,6 +98,7 @@ class EmulatedRTC:
         faults: MessageFaults | Mapping[str, MessageFaults] | None = None,
         dtype: Any = np.float32,
         fringe_endpoint: str | None = None,
+        restarts_at_s: Sequence[float] = (),
     ) -> None:
         if not static:
             raise ValueError("static: at least one telescope is needed")
@@ -103,6 +111,9 @@ class EmulatedRTC:
                 raise ValueError(f"faults for unknown telescopes {sorted(unknown)}; known: {sorted(static)}")
         self.static = dict(static)
         self.faults = faults
+        self._restarts_at_s = sorted(float(t) for t in restarts_at_s)
+        self._counter_base: int | None = 0  # wire counter = plant counter - base; None: at the next frame
+        self.restarts = 0
         # Replies are encoded once: the static server thread then reads only immutable bytes.
         self._replies = {
             name: [bytes(p) for p in encode_static_reply(data)] for name, data in self.static.items()
@@ -214,12 +225,19 @@ class EmulatedRTC:
         static = self.static.get(telescope)
         if static is None:
             raise ValueError(f"unknown telescope {telescope!r}; known: {sorted(self.static)}")
+        clock_s = timestamp_ns * 1e-9 if now_s is None else now_s
+        while self._restarts_at_s and clock_s >= self._restarts_at_s[0]:
+            del self._restarts_at_s[0]
+            self._counter_base = None
+            self.restarts += 1
+        if self._counter_base is None:  # the first frame of the new run: every telescope's counter is the same
+            self._counter_base = frame_counter
         parts = encode_ao_frame(
-            static.telescope_id, frame_counter, timestamp_ns,
+            static.telescope_id, frame_counter - self._counter_base, timestamp_ns,
             np.asarray(residual_slopes, dtype=self.dtype), np.asarray(commands, dtype=self.dtype),
             telescope=telescope,
         )
-        self._send(self._pub, parts, self._faults_for(telescope), timestamp_ns * 1e-9 if now_s is None else now_s)
+        self._send(self._pub, parts, self._faults_for(telescope), clock_s)
 
     def publish_fringe(self, counter: int, timestamp_ns: int, opd_m: Any, *, now_s: float | None = None) -> None:
         """Publish one fringe-tracker measurement (docs/protocol.md section 7).

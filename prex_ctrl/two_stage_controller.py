@@ -253,14 +253,32 @@ class TwoStageController:
             self._rebase_woofer(np.zeros(self.mapping.n_baselines))
             self.woofer.set_output(np.zeros(self.mapping.n_baselines))
         elif old == "prex+woofer":
-            # The tweeter's command is in the mapping's gauge, so M B d_t = d_t exactly.
-            u = self.woofer.output + self._tweeter_d @ self._b.T
-            self.woofer.set_output(u)
-            self._rebase_woofer(u)
+            self._hand_tweeter_to_woofer()
         self._tweeter_d[:] = 0.0
         self.tweeter.reset()
         self.gate.reset()
         self._mode = mode
+
+    def restart_tweeter(self) -> None:
+        """P-REx starts over (its telemetry history is void, e.g. after an RTC restart).
+
+        The tweeter's current command is handed to the woofer, so the setpoints do not
+        step; the tweeter re-references the pistons at its next frame and the gate starts
+        closed and fades in on the new wind, as after :meth:`start`. The woofer runs on.
+        Outside ``"prex+woofer"`` there is nothing to restart.
+        """
+        if self._mode != "prex+woofer":
+            return
+        self._hand_tweeter_to_woofer()
+        self._tweeter_d[:] = 0.0
+        self.tweeter.reset()
+        self.gate.reset()
+
+    def _hand_tweeter_to_woofer(self) -> None:
+        # The tweeter's command is in the mapping's gauge, so M B d_t = d_t exactly.
+        u = self.woofer.output + self._tweeter_d @ self._b.T
+        self.woofer.set_output(u)
+        self._rebase_woofer(u)
 
     def _rebase_woofer(self, u: NDArray[np.float64]) -> None:
         self._woofer_d[:] = u @ self._m.T

@@ -132,3 +132,52 @@ def test_a_controller_slower_to_start_than_links_start_timeout_is_a_clear_error(
     with pytest.raises(RuntimeError, match=r"plant process exited .*links\.start_timeout_s = 2\.0 s"):
         run_over_links(config, "prex+woofer", SECONDS, woofer_gain=GAIN, crossover_hz=0.0)
     assert "no controller within 2.0 s (links.start_timeout_s)" in capfd.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def six_seconds():
+    return load_config(None, overrides={"simulation.duration_s": 6.0, "array.telescopes": TWO_UTS})
+
+
+def _stall_then(restart: bool) -> dict:
+    """The RTC's stream stops 3.1-3.3 s; with ``restart`` it comes back counting from 0."""
+    return {"answer_timeout_s": 0.02,
+            "rtc_options": {"faults": MessageFaults(np.random.default_rng(3), stall=(3.1, 3.3)),
+                            "restarts_at_s": [3.3] if restart else []}}
+
+
+def test_an_rtc_restart_is_followed_without_a_step_and_prex_starts_over(six_seconds):
+    """After the restart the controller's clock runs on, the tweeter hands over and fits again."""
+    runs = {restart: run_over_links(six_seconds, "prex+woofer", 6.0, woofer_gain=GAIN, crossover_hz=0.0,
+                                    plant_options=_stall_then(restart)) for restart in (False, True)}
+    over, same = runs[True], runs[False]
+    links = over.counters["links"]
+    _ledger_exact(over.counters)
+    assert links["plant"]["rtc"]["restarts"] == 1 and links["controller"]["rtc restarts"] == 1
+    assert all(links["controller"]["rtc"][name]["restarts"] == 1 for name in ("U1", "U2"))
+    assert same.counters["links"]["controller"]["rtc restarts"] == 0
+    t = over.frame_time_s
+    # Every frame after the restart was acted on and booked to its own plant frame (the
+    # counter began again at 0; the controller placed it by the exposure times).
+    stalled = (t >= 3.12) & (t < 3.28)
+    after = t >= 3.3
+    assert np.isnan(over.setpoints_m[stalled]).all() and not np.isnan(over.setpoints_m[after]).any()
+    assert not np.isnan(over.setpoints_m[t < 3.08]).any()
+    # Up to the stall both runs are the same run; at the first frame after it the setpoints
+    # differ by at most one tweeter increment: the tweeter's command went to the woofer.
+    before = t < 3.08
+    np.testing.assert_allclose(over.setpoints_m[before], same.setpoints_m[before], rtol=0, atol=0.6e-9)
+    first = np.flatnonzero(after)[0]
+    assert np.max(np.abs(over.setpoints_m[first] - same.setpoints_m[first])) < 3e-9
+    # P-REx started over: the gate closed at the restart and opened again after the first
+    # fit of the new stream, whose 2 s window begins with the first frame at 3.3 s and ends
+    # one frame before 5.3 s on the controller's clock (applied 0.1 s later).
+    assert same.gate_weight[first] == 1.0 and over.gate_weight[first] == 0.0
+    assert over.gate_weight[-1] > 0.0
+    fits = [fit_time for fit_time, *_ in over.wind_fits]
+    assert len(fits) == 1 and fits[0] == pytest.approx(5.3 - 1 / six_seconds.ao.frame_rate_hz, abs=1e-9), fits
+    # The woofer alone held the fringes while P-REx was out (3.3-5.4 s): every residual
+    # within a quarter wave, the rms at the woofer's level, far below the OPD it corrects.
+    settled = over.tick_time_s > over.settle_s
+    assert np.all(over.within_quarter_wave == 1.0)
+    assert np.all(over.rms_m < 0.05 * over.true_opd_m[settled].std(axis=0)), over.rms_m

@@ -166,7 +166,7 @@ def test_plant_stream_arrives_whole_over_curve_tcp(plant, tmp_path):
         assert sets == 300 and fringes > 500
         counters = client.counters()
         for name in plant.names:
-            assert counters[name] == {"received": 300, "used": 300, "dropped": {}, "gaps": 0}
+            assert counters[name] == {"received": 300, "used": 300, "dropped": {}, "gaps": 0, "restarts": 0}
         assert counters[FRINGE_TRACKER]["used"] == fringes
         assert counters["frame sets"] == {"completed": 300, "incomplete": 0, "pending": 0}
         assert not client.stalled
@@ -313,6 +313,72 @@ def test_dead_telescope_cannot_grow_the_pending_sets(link):
     assert client.pending_sets == 8
     assert client.ledgers["A"].dropped == {"incomplete set": 32}
     assert client.ledgers["A"].used == 8
+
+
+def _publish(rtc: EmulatedRTC, counter: int, timestamp_ns: int, names=NAMES) -> None:
+    for name in names:
+        rtc.publish_frame(name, counter, timestamp_ns, *frame_arrays(counter))
+
+
+def test_an_rtc_restart_begins_a_new_stream_and_a_reordered_frame_stays_stale(link):
+    """Counter back with a later timestamp: a restart; counter back with an older one: stale."""
+    rtc, client = link()
+    period = 2_000_000
+    received: list = []
+    for counter in range(100, 120):
+        _publish(rtc, counter, counter * period)
+    # A's frame 115 again, a reordered copy (older exposure): stale, not a restart.
+    rtc.publish_frame("A", 115, 115 * period, *frame_arrays(115))
+    # A's stream restarts (counter 0, exposure later) while B's frame 120 of the old stream waits.
+    rtc.publish_frame("B", 120, 120 * period, *frame_arrays(120))
+    for counter in range(0, 10):
+        _publish(rtc, counter, (200 + counter) * period)
+    drain(client, 0.3, received)
+    counters = [r.frame_counter for r in received]
+    assert counters == list(range(100, 120)) + list(range(10))
+    assert [r.restarted for r in received] == [False] * 20 + [True] + [False] * 9
+    assert client.restarts == {"A": 1, "B": 1}
+    assert dict(client.ledgers["A"].dropped) == {"stale": 1}
+    # B's 120 was pending when A restarted (A's restart keeps it: no A frame in it); B's
+    # restart drops it, as a set of the old stream that can no longer complete.
+    assert dict(client.ledgers["B"].dropped) == {"incomplete set": 1}
+    assert client.gaps == {"A": 0, "B": 0}
+    assert client.counters()["A"]["restarts"] == 1
+    assert_exact(client)
+
+
+def test_a_restart_on_a_clock_that_starts_again_is_found_by_the_counter(link):
+    """An emulator on simulated time restarts its timestamps too: a counter 1000 back is a restart."""
+    rtc, client = link(client_kwargs={"restart_frames": 1000})
+    received: list = []
+    for counter in range(1500, 1520):
+        _publish(rtc, counter, counter * 2_000_000)
+    for counter in (600, 601):          # 919 back, older timestamps: reordered, stale
+        _publish(rtc, counter, counter * 2_000_000)
+    for counter in (0, 1, 2):           # 1519 back: a restart although the clock restarted too
+        _publish(rtc, counter, counter * 2_000_000)
+    drain(client, 0.3, received)
+    assert [r.frame_counter for r in received] == list(range(1500, 1520)) + [0, 1, 2]
+    assert client.restarts == {"A": 1, "B": 1}
+    assert all(dict(client.ledgers[n].dropped) == {"stale": 2} for n in NAMES)
+    assert_exact(client)
+
+
+def test_a_restart_drops_the_old_streams_pending_sets(link):
+    """A's old frames waiting for B's can never complete once A restarted: incomplete set."""
+    rtc, client = link()
+    received: list = []
+    for counter in range(50, 55):
+        _publish(rtc, counter, counter * 2_000_000)
+    for counter in range(55, 58):       # B's frames of these never come (B is down)
+        rtc.publish_frame("A", counter, counter * 2_000_000, *frame_arrays(counter))
+    for counter in range(0, 5):         # both restart
+        _publish(rtc, counter, (100 + counter) * 2_000_000)
+    drain(client, 0.3, received)
+    assert [r.frame_counter for r in received] == [50, 51, 52, 53, 54, 0, 1, 2, 3, 4]
+    assert dict(client.ledgers["A"].dropped) == {"incomplete set": 3}
+    assert client.pending_sets == 0 and client.counters()["frame sets"]["incomplete"] == 3
+    assert_exact(client)
 
 
 @pytest.mark.parametrize("zmq_default", [False, True])

@@ -491,6 +491,38 @@ def test_bumpless_start_and_mode_switches(kind):
         c.start(np.full(4, 1.0))                                       # outside the stroke
 
 
+def test_restart_tweeter_hands_its_command_to_the_woofer_and_fades_in_again():
+    """After an RTC restart P-REx's pistons start again from 0: no step, the tweeter starts over."""
+    rng = np.random.default_rng(8)
+    c = make_controller()
+    c.start()
+    pistons = np.zeros(4)
+    for k in range(600):
+        pistons = pistons + rng.normal(0, 1e-8, 4)
+        if k % 5 == 0:
+            c.on_fringe_measurement(rng.normal(0, 1e-8, 6))
+        d = c.on_ao_frame(pistons, True)
+    tweeter = c.tweeter_command.copy()
+    assert np.abs(tweeter).max() > 1e-8 and c.gate.weight == 1.0
+    c.restart_tweeter()
+    np.testing.assert_array_equal(c.tweeter_command, np.zeros(4))
+    assert c.gate.weight == 0.0
+    # The new stream's pistons begin near 0 again: the setpoints do not move with them.
+    fresh = rng.normal(0, 1e-9, 4)
+    np.testing.assert_allclose(c.on_ao_frame(fresh, True), d, rtol=0, atol=1e-18)
+    # Then the tweeter follows the new pistons' increments, faded in from w = 0.
+    step = np.array([1e-8, -2e-8, 3e-8, 0.0])
+    d1 = c.on_ao_frame(fresh + step, True)
+    w = c.gate.weight
+    assert 0.0 < w < 1.0
+    moved = d1 - d
+    assert 0.0 < np.abs(moved).max() < np.abs(step - step[0]).max()
+    woofer = make_controller()
+    woofer.set_mode("woofer")
+    woofer.restart_tweeter()   # nothing to restart outside prex+woofer
+    assert woofer.mode == "woofer"
+
+
 def saturation_run(anti_windup: bool, stroke=1e-6, n_frames=1500):
     """Two telescopes; the target piston is beyond the stroke for 1 s, then back inside.
 

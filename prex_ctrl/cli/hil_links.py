@@ -171,8 +171,8 @@ def run_over_links(
 
             def stop() -> bool:
                 nonlocal last
-                if progress is not None and node.last_counter is not None:
-                    second = int(node.last_counter / config.ao.frame_rate_hz)
+                if progress is not None and node.last_frame_index is not None:
+                    second = int(node.last_frame_index / config.ao.frame_rate_hz)
                     if second > last:
                         last = second
                         progress(float(second))

@@ -59,6 +59,36 @@ class ControllerLog:
     step_s: list[float] = field(default_factory=list)
 
 
+class RTCRestartError(ConnectionError):
+    """The RTC restarted in a way the running controller cannot follow (new static data).
+
+    A ConnectionError, as the RTC link's own errors: ``prex run`` reports it in one line.
+    """
+
+
+def static_changes(before, after) -> list[str]:
+    """What differs between two telescopes' static data that the P-REx pipeline depends on.
+
+    Parameters
+    ----------
+    before, after : drivers.telemetry_wire.StaticData
+
+    Returns
+    -------
+    list of str
+        The names of the fields that changed (empty: the same geometry and timing).
+    """
+    out = []
+    for name in ("subap_mask", "interaction_matrix"):
+        a, b = getattr(before, name), getattr(after, name)
+        if a.shape != b.shape or not np.array_equal(a, b):
+            out.append(name)
+    for name in ("frame_rate_hz", "subap_pitch_m", "loop_delay_frames", "slope_units"):
+        if getattr(before, name) != getattr(after, name):
+            out.append(f"{name} {getattr(before, name)!r} -> {getattr(after, name)!r}")
+    return out
+
+
 class ControllerNode:
     """The two-stage controller on the real-time links of ``config.links``.
 
@@ -121,6 +151,7 @@ class ControllerNode:
             raise ValueError(f"the RTC runs at {self.frame_rate_hz} Hz but ao.frame_rate_hz is "
                              f"{config.ao.frame_rate_hz} Hz")
         self.slope_units = ref.slope_units
+        self.static = static  # what the pipeline was built for: an RTC restart must serve the same
         tel = config.telescope
         options = {**pipeline_settings(config.controller),
                    "fit_history_limit": None if record else FIT_HISTORY_UNRECORDED, **(pipeline_options or {})}
@@ -174,6 +205,12 @@ class ControllerNode:
         self.frozen = False
         self.freezes = 0
         self.last_counter: int | None = None
+        #: The frame index of the last set acted on: the counter, continued across RTC restarts.
+        self.last_frame_index: int | None = None
+        self._index_offset = 0          # frame index - frame counter (changes at an RTC restart)
+        self._last_timestamp_ns = 0     # the last set's exposure time, ns
+        self._last_set_wall = 0.0       # and when it was acted on, s (time.monotonic)
+        self.rtc_restarts = 0
         self.log = ControllerLog()
         self.record = bool(record)
         self._last_setpoints = np.zeros(len(self.names))
@@ -244,12 +281,15 @@ class ControllerNode:
         if not self._started:
             self.controller.start()
             self._started = True
+        elif frames.restarted:
+            self._on_rtc_restart(frames)
         self.frozen = False
         res = np.stack([frames.frames[name].residual_slopes for name in self.names])
         if self.slope_units != "rad":
             res = slopes_to_m_per_m(res, self.slope_units, self.config.wfs.pixel_scale_arcsec)
         cmd = np.stack([frames.frames[name].commands for name in self.names])
-        t = frames.frame_counter / self.frame_rate_hz
+        index = frames.frame_counter + self._index_offset
+        t = index / self.frame_rate_hz
         out = self.pipeline.on_frames(res, cmd, t)
         if self.mode == "prex+woofer":
             sp = self.controller.on_ao_frame(out.pistons, quality=out.quality, wind_state=out.wind_state, now_s=t)
@@ -260,27 +300,32 @@ class ControllerNode:
         # frames, lines holding) must not read as a silent actuator.
         self.actuator.send(sp, now_s=t)
         self.last_counter = frames.frame_counter
+        self.last_frame_index = index
+        self._last_timestamp_ns = frames.timestamp_ns
+        self._last_set_wall = time.monotonic()
         self._last_setpoints = np.asarray(sp, dtype=float)
         self._last_pistons = np.asarray(out.pistons, dtype=float)
         if not self.record:
             return
         log = self.log
         log.step_s.append(time.perf_counter() - t0)
-        log.frame_counter.append(frames.frame_counter)
+        log.frame_counter.append(index)
         log.setpoints_m.append(np.array(sp, dtype=float))
         log.pistons_m.append(np.asarray(out.pistons, dtype=float))
         log.gate_weight.append(self.controller.gate.weight if self.mode == "prex+woofer" else 0.0)
 
     def run(self, until_counter: int | None = None, duration_s: float | None = None,
             should_stop: Callable[[], bool] | None = None, idle_timeout_s: float | None = None) -> None:
-        """Run until frame ``until_counter`` was acted on, ``duration_s`` passed, ``should_stop()``
-        or no telemetry for ``idle_timeout_s`` (after the first frame)."""
+        """Run until the frame of index ``until_counter`` (the frame counter, continued across
+        RTC restarts: :attr:`last_frame_index`) was acted on, ``duration_s`` passed,
+        ``should_stop()`` or no telemetry for ``idle_timeout_s`` (after the first frame)."""
         start = time.monotonic()
         last_frame = start
         while True:
             if self.step(timeout_s=0.01):
                 last_frame = time.monotonic()
-                if until_counter is not None and self.last_counter is not None and self.last_counter >= until_counter:
+                if (until_counter is not None and self.last_frame_index is not None
+                        and self.last_frame_index >= until_counter):
                     return
             now = time.monotonic()
             if duration_s is not None and now - start >= duration_s:
@@ -289,6 +334,39 @@ class ControllerNode:
                 return
             if idle_timeout_s is not None and self._started and now - last_frame > idle_timeout_s:
                 return
+
+    def _on_rtc_restart(self, frames) -> None:
+        """The RTC's stream began again (docs/protocol.md section 8): check, re-clock, restart P-REx.
+
+        Raises
+        ------
+        RTCRestartError
+            If the RTC's static data cannot be fetched or differ from what the pipeline was
+            built for; the lines are then holding.
+        """
+        from drivers.rtc_client import RTCLinkError
+
+        self.rtc_restarts += 1
+        try:
+            changed = [f"{name}: {what}" for name, before in zip(self.names, self.static)
+                       for what in static_changes(before, self.rtc.fetch_static(name))]
+        except RTCLinkError as exc:
+            self.actuator.hold("RTC restarted, static data unavailable")
+            raise RTCRestartError(f"the RTC restarted and its static data could not be fetched: {exc}") from exc
+        if changed:
+            self.actuator.hold("RTC restarted with other static data")
+            raise RTCRestartError("the RTC restarted with other static data (" + "; ".join(changed)
+                                  + "): the controller must be restarted for the new geometry")
+        # The exposure times bridge the outage (the RTC's clock runs on while its counter
+        # starts again); the wall clock only if they do not increase.
+        rate = self.frame_rate_hz
+        elapsed_s = (frames.timestamp_ns - self._last_timestamp_ns) * 1e-9
+        if not elapsed_s > 0:
+            elapsed_s = time.monotonic() - self._last_set_wall
+        index = self.last_frame_index + max(1, round(elapsed_s * rate))
+        self._index_offset = index - frames.frame_counter
+        self.pipeline.reset()
+        self.controller.restart_tweeter()
 
     def drain(self, quiet_s: float = 0.2) -> None:
         """Handle whatever is still queued, until the links have been quiet for ``quiet_s``."""
@@ -330,7 +408,8 @@ class ControllerNode:
             "predicted_opd_m": predicted,
             "commands_m": {str(line): float(v) for line, v in zip(self.actuator.lines, setpoints)},
             "counters": {"rtc": self.rtc.counters(), "actuator": self.actuator.counters(),
-                         "freezes": self.freezes, "alarms": list(self.actuator.alarms),
+                         "freezes": self.freezes, "rtc restarts": self.rtc_restarts,
+                         "alarms": list(self.actuator.alarms),
                          "controller": self.controller.counters, "wind fits": self.wind_fit_counters()},
         }
 
