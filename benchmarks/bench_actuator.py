@@ -20,8 +20,8 @@ import uuid
 import numpy as np
 
 from drivers.actuators import open_actuator
-from hil_sim.delay_line_node_can import CanDelayLineNode
-from hil_sim.delay_line_node_zmq import ZmqDelayLineNode
+from hil_sim.nodes.delay_line_node_can import CanDelayLineNode
+from hil_sim.nodes.delay_line_node_zmq import ZmqDelayLineNode
 
 LINES = [0, 1, 2, 3]
 LIMITS = {"stroke_m": 1e-3, "max_step_m": 2e-6, "status_timeout_s": 1e9}

@@ -26,7 +26,7 @@ import time
 import numpy as np
 
 from hil_sim.plant import HILPlant
-from prex_ctrl.cli.closed_loop import (
+from prex_ctrl.hil.in_process import (
     compare_modes,
     format_table,
     make_controller,

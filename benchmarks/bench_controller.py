@@ -23,13 +23,13 @@ import argparse
 import numpy as np
 from timing import per_call
 
-from prex_ctrl.command_limits import CommandLimiter
-from prex_ctrl.piston_prediction import PistonPredictor
-from prex_ctrl.tweeter import Tweeter
-from prex_ctrl.tweeter_gate import TweeterGate
-from prex_ctrl.two_stage_controller import TwoStageController
-from prex_ctrl.wind_fit import QUALITY_OK
-from prex_ctrl.wind_kalman import WindKalman
+from prex_ctrl.control.limits import CommandLimiter
+from prex_ctrl.estimation.piston import PistonPredictor
+from prex_ctrl.control.tweeter import Tweeter
+from prex_ctrl.control.gate import TweeterGate
+from prex_ctrl.control.two_stage import TwoStageController
+from prex_ctrl.estimation.wind_fit import QUALITY_OK
+from prex_ctrl.estimation.wind_kalman import WindKalman
 
 N_TEL, AO_HZ, FT_HZ = 4, 500.0, 100.0
 

@@ -26,10 +26,10 @@ import numpy as np
 import scipy.fft as sfft
 from timing import timed
 
-from prex_ctrl.covariance_map import StreamingCovariance, covariance_maps
-from prex_ctrl.pol_slopes import PolSlopeReconstructor, pol_slopes_batch
-from prex_ctrl.subaperture_geometry import illuminated_centroids
-from prex_ctrl.wind_fit import default_binning, default_lags, estimate_wind, fit_wind
+from prex_ctrl.estimation.covariance.maps import StreamingCovariance, covariance_maps
+from prex_ctrl.estimation.pol import PolSlopeReconstructor, pol_slopes_batch
+from prex_ctrl.estimation.subapertures import illuminated_centroids
+from prex_ctrl.estimation.wind_fit import default_binning, default_lags, estimate_wind, fit_wind
 
 
 def pupil_mask(n: int, obstruction: float = 0.14) -> np.ndarray:

@@ -3,7 +3,7 @@
 In one process, over real ZeroMQ sockets (inproc by default, or ipc or loopback tcp), this times:
 
 1. ``RTCClient.receive`` of one complete AO frame set of 2 and 4 telescopes: ZeroMQ receive,
-   decode (`drivers.telemetry_wire`) and assembly. A real `hil_sim.rtc_emulator.EmulatedRTC`
+   decode (`drivers.wire.ao`) and assembly. A real `hil_sim.nodes.rtc_emulator.EmulatedRTC`
    publishes the AO frames of a real `hil_sim.plant.HILPlant` (``vlti_gravity``: CIAO 9x9,
    float32 on the wire) with increasing counters; the whole set is queued before the timer
    starts, so the figure is the client's work, not the link's latency. Two rows time the
@@ -11,11 +11,11 @@ In one process, over real ZeroMQ sockets (inproc by default, or ipc or loopback 
    `FrameLedger.decode` (the per-telescope decoder and counting that ``receive`` uses).
 2. ``ActuatorBackend.send`` for 2 and 4 delay lines: the policy (validation, stroke and slew
    limits, sequences, heartbeat clock) and the transport, for the in-memory twin (policy
-   only), the ZeroMQ backend talking to a real `hil_sim.delay_line_node_zmq.ZmqDelayLineNode`,
+   only), the ZeroMQ backend talking to a real `hil_sim.nodes.delay_line_node_zmq.ZmqDelayLineNode`,
    and the CAN backend on a python-can virtual bus with a `CanDelayLineNode`. The node is
    polled after each send, outside the timer; then ``poll_status`` drains its answers (one
    status per line) under a timer of its own, as the control loop calls it every frame.
-   An ``encode`` row times `drivers.actuator_wire.encode_command` alone.
+   An ``encode`` row times `drivers.wire.actuator.encode_command` alone.
 
 Run::
 
@@ -47,16 +47,16 @@ import numpy as np
 import zmq
 
 import drivers
-from drivers.actuator_can_frames import Command
-from drivers.actuator_wire import encode_command
+from drivers.wire.can_frames import Command
+from drivers.wire.actuator import encode_command
 from drivers.actuators import open_actuator
 from drivers.rtc_client import FrameSet, RTCClient
-from drivers.telemetry_wire import FrameLedger, decode_ao_frame
+from drivers.wire.ao import FrameLedger, decode_ao_frame
 from drivers.zmq_security import LinkSecurity
-from hil_sim.delay_line_node_can import CanDelayLineNode
-from hil_sim.delay_line_node_zmq import ZmqDelayLineNode
+from hil_sim.nodes.delay_line_node_can import CanDelayLineNode
+from hil_sim.nodes.delay_line_node_zmq import ZmqDelayLineNode
 from hil_sim.plant import HILPlant
-from hil_sim.rtc_emulator import EmulatedRTC
+from hil_sim.nodes.rtc_emulator import EmulatedRTC
 from prex_ctrl.config import load_config
 
 #: Frames (or sends) run before timing starts: caches, numba-free paths and zmq pipes warm up.

@@ -1,4 +1,4 @@
-"""Timing of the layer detection (prex_ctrl.layer_detection) on one core.
+"""Timing of the layer detection (prex_ctrl.estimation.layers.detection) on one core.
 
 Usage::
 
@@ -29,13 +29,13 @@ from timing import timed
 
 from hil_sim.plant import HILPlant
 from prex_ctrl.config import load_config
-from prex_ctrl.covariance_map import covariance_maps
-from prex_ctrl.layer_detection import (
+from prex_ctrl.estimation.covariance.maps import covariance_maps
+from prex_ctrl.estimation.layers.detection import (
     default_layer_lags,
     detect_layers,
     detect_layers_from_maps,
 )
-from prex_ctrl.wind_fit import default_binning
+from prex_ctrl.estimation.wind_fit import default_binning
 
 
 def open_loop_slopes(preset: str, seconds: float, seed: int = 1) -> tuple[list[np.ndarray], HILPlant]:

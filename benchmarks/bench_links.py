@@ -34,7 +34,7 @@ How arrival is measured
 -----------------------
 ``PlantNode`` stamps each command right after the node's transport returned it
 (``time.time_ns``, before decoding) and books it by sequence to the frame it answers
-(``PlantRun.setpoint_arrival_ns``; :class:`hil_sim.hil_node.SetpointArrivals`). This script
+(``PlantRun.setpoint_arrival_ns``; :class:`hil_sim.nodes.plant_node.SetpointArrivals`). This script
 keeps an independent check: it wraps the node's transport hook to stamp the same moment, books
 the k-th track command of a line to the k-th frame set the controller acted on, and checks that
 booking with the command's own ``timestamp_ns`` (it must fall inside the controller's handling
@@ -70,9 +70,9 @@ from typing import Any
 import numpy as np
 import zmq
 
-from drivers.actuator_can_frames import Command
-from drivers.actuator_wire import decode_command
-from drivers.wire_error import WireError
+from drivers.wire.can_frames import Command
+from drivers.wire.actuator import decode_command
+from drivers.wire.errors import WireError
 from prex_ctrl.config import Config, load_config
 
 #: After the last frame the node is polled until no command came for this long (a controller
@@ -106,7 +106,7 @@ def rss_bytes(pid: int | str = "self") -> int:
 class ArrivalStamps:
     """Receive stamps of the track commands at an emulated delay-line node.
 
-    Installed on a :class:`hil_sim.delay_line_node.DelayLineNodeGroup` instance: its
+    Installed on a :class:`hil_sim.nodes.delay_line_node.DelayLineNodeGroup` instance: its
     ``_receive`` hook is wrapped to stamp ``time.time_ns()`` as a message comes out of the
     transport, its ``_dispatch`` hook to book that stamp (and the command's own
     ``timestamp_ns``) to the line's k-th accepted track command. Arrays are preallocated
@@ -240,7 +240,7 @@ class ControllerProbe:
 
 def _plant_source(config: Config, seconds: float, out_path: str) -> None:
     """Child process: the real-time :class:`PlantNode`, instrumented; results to ``out_path``."""
-    from hil_sim.hil_node import PlantNode
+    from hil_sim.nodes.plant_node import PlantNode
 
     n_frames = round(seconds * config.ao.frame_rate_hz) + 2
     n_ticks = round(seconds * config.simulation.clock_rate_hz)
@@ -297,9 +297,9 @@ class ReplayRTC:
     """
 
     def __init__(self, config: Config, record_s: float, seed: int | None = None) -> None:
-        from hil_sim.hil_node import link_security, open_delay_line_node
+        from hil_sim.nodes.plant_node import link_security, open_delay_line_node
         from hil_sim.plant import HILPlant
-        from hil_sim.rtc_emulator import EmulatedRTC
+        from hil_sim.nodes.rtc_emulator import EmulatedRTC
 
         self.config = config
         plant = HILPlant(config, seed=seed)
@@ -431,7 +431,7 @@ def _floor_plant(config: Config, rounds: int, out_path: str) -> None:
     no decoding, no controller: the wake-ups and the transport only.
     """
     from drivers.zmq_security import secure_server, start_authenticator
-    from hil_sim.hil_node import link_security
+    from hil_sim.nodes.plant_node import link_security
 
     security = link_security(config)
     links = config.links
@@ -488,8 +488,8 @@ def run_floor(config: Config, seconds: float, transport: str = "tcp", busy_poll:
     ``links.busy_poll``: the wake-up on this side is gone, the child's remains.
     """
     from drivers.zmq_security import secure_client
-    from hil_sim.hil_node import link_security
-    from prex_ctrl.cli.hil_links import private_links
+    from hil_sim.nodes.plant_node import link_security
+    from prex_ctrl.hil.over_links import private_links
 
     load_before = os.getloadavg()
     rounds = round(seconds * config.ao.frame_rate_hz)
@@ -593,8 +593,8 @@ def run_links(config: Config, seconds: float, *, transport: str = "tcp", source:
         Longest wait for the plant process to serve, s.
     """
     from drivers.rtc_client import RTCLinkError
-    from prex_ctrl.cli.hil_links import private_links
-    from prex_ctrl.cli.realtime_loop import ControllerNode
+    from prex_ctrl.hil.over_links import private_links
+    from prex_ctrl.runtime.node import ControllerNode
 
     load_before = os.getloadavg()
     ctl = config.controller

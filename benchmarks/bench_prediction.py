@@ -14,8 +14,8 @@ import argparse
 import numpy as np
 from timing import per_call
 
-from prex_ctrl.piston_prediction import PistonPredictor
-from prex_ctrl.wind_kalman import WindKalman
+from prex_ctrl.estimation.piston import PistonPredictor
+from prex_ctrl.estimation.wind_kalman import WindKalman
 
 
 def main() -> None:

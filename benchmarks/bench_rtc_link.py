@@ -19,9 +19,9 @@ import uuid
 import numpy as np
 
 from drivers.rtc_client import FrameSet, RTCClient
-from drivers.telemetry_wire import StaticData
+from drivers.wire.ao import StaticData
 from drivers.zmq_security import LinkSecurity
-from hil_sim.rtc_emulator import EmulatedRTC
+from hil_sim.nodes.rtc_emulator import EmulatedRTC
 
 CASES = {"vlti_gravity": (9, 62), "gravity_plus": (40, 1300)}  # (N subapertures, A commands)
 NAMES = ("U1", "U2", "U3", "U4")

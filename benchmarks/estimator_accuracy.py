@@ -22,8 +22,8 @@ import numpy as np
 
 from hil_sim.plant import HILPlant
 from prex_ctrl.config import load_config
-from prex_ctrl.subaperture_geometry import fully_illuminated_mask, illuminated_centroids
-from prex_ctrl.wind_fit import estimate_wind
+from prex_ctrl.estimation.subapertures import fully_illuminated_mask, illuminated_centroids
+from prex_ctrl.estimation.wind_fit import estimate_wind
 
 CASES = [(5, 0), (8, 60), (10, 45), (12, 135), (15, 200), (18, 250), (20, 300), (25, 330)]
 

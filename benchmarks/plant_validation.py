@@ -15,7 +15,7 @@ from scipy.signal import welch
 
 from hil_sim.plant import HILPlant
 from prex_ctrl.config import load_config
-from prex_ctrl.turbulence_theory import gtilt_variance_one_axis
+from hil_sim.theory import gtilt_variance_one_axis
 
 
 def ao_reduction(overrides: dict) -> tuple[float, float]:

@@ -14,7 +14,7 @@ Prints the residual (true - P-REx) std against the OPD std, the PSD ratio over
 0.2-1 Hz, the rms ratio above 1 Hz, the coherence and the turnover frequency.
 
 ``--wfs-model diffractive`` runs the plant with the image-based Shack-Hartmann
-(:mod:`hil_sim.shack_hartmann_diffractive`), the interaction matrix calibrated
+(:mod:`hil_sim.ao.shack_hartmann_diffractive`), the interaction matrix calibrated
 through it. ``--pol-im geometric`` rebuilds the POL slopes with the geometric
 model's interaction matrix instead of the recorded one (isolates the optical
 gain of the calibration); ``--pixel-scale-arcsec`` and ``--field-arcsec``
@@ -33,17 +33,17 @@ from unittest import mock
 import numpy as np
 
 import hil_sim.plant as plant_module
-from hil_sim.ao_loop import interaction_matrix_by_poking
+from hil_sim.ao.ao_loop import interaction_matrix_by_poking
 from hil_sim.plant import HILPlant
-from hil_sim.recorder import record_run
-from hil_sim.shack_hartmann import ShackHartmann
-from hil_sim.telescope import wavefront_sensor_from_config
+from hil_sim.recording.recorder import record_run
+from hil_sim.ao.shack_hartmann import ShackHartmann
+from hil_sim.ao.telescope import wavefront_sensor_from_config
 from prex_ctrl.config import Config, load_config
-from prex_ctrl.piston_prediction import piston_increments
-from prex_ctrl.pol_slopes import pol_slopes_batch, tip_tilt
-from prex_ctrl.spectra import band_mean, band_rms, coherence, psd, turnover_frequency
-from prex_ctrl.subaperture_geometry import fully_illuminated_mask
-from prex_ctrl.wind_fit import estimate_wind
+from prex_ctrl.estimation.piston import piston_increments
+from prex_ctrl.estimation.pol import pol_slopes_batch, tip_tilt
+from prex_ctrl.estimation.spectra import band_mean, band_rms, coherence, psd, turnover_frequency
+from prex_ctrl.estimation.subapertures import fully_illuminated_mask
+from prex_ctrl.estimation.wind_fit import estimate_wind
 
 
 def build_plant(cfg: Config, subsamples: int | None = None) -> HILPlant:

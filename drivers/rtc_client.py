@@ -3,7 +3,7 @@
 `RTCClient` connects to what the RTC binds (docs/protocol.md): a PUB of AO frames
 (``ao/<telescope>``, section 1) and fringe-tracker measurements (``ft``, section 7, on the
 same socket or on a separate endpoint), and a REP for the static data (section 2). The same
-class talks to the real RTC and to `hil_sim.rtc_emulator.EmulatedRTC`; only the endpoints
+class talks to the real RTC and to `hil_sim.nodes.rtc_emulator.EmulatedRTC`; only the endpoints
 and keys in the config differ.
 
 `receive` assembles one `FrameSet` per AO frame counter, with the frame of every configured
@@ -35,12 +35,12 @@ from typing import Any
 
 import zmq
 
-from drivers.fringe_wire import (
+from drivers.wire.fringe import (
     FT_TOPIC,
     FringeWireMeasurement,
     decode_fringe_measurement,
 )
-from drivers.telemetry_wire import (
+from drivers.wire.ao import (
     AOWireFrame,
     FrameLedger,
     StaticData,

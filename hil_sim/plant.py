@@ -24,15 +24,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil_sim.atmosphere import Atmosphere, TurbulentLayer
-from hil_sim.deformable_mirror import Corrector
-from hil_sim.delay_line import DelayLine
-from hil_sim.fringe_tracker import FringeMeasurement, FringeTracker
-from hil_sim.interferometer import ArrayGeometry
-from hil_sim.pupil import Pupil
-from hil_sim.shack_hartmann import ARCSEC, centroid_noise_rms_rad
-from hil_sim.telescope import AOFrame, AOTelescope, wavefront_sensor_from_config
-from hil_sim.vibrations import InstrumentVibrations, VibrationLine
+from hil_sim.atmosphere.frozen_flow import Atmosphere, TurbulentLayer
+from hil_sim.ao.deformable_mirror import Corrector
+from hil_sim.interferometer.delay_line import DelayLine
+from hil_sim.interferometer.fringe_tracker import FringeMeasurement, FringeTracker
+from hil_sim.interferometer.array import ArrayGeometry
+from hil_sim.ao.pupil import Pupil
+from hil_sim.ao.shack_hartmann import ARCSEC, centroid_noise_rms_rad
+from hil_sim.ao.telescope import AOFrame, AOTelescope, wavefront_sensor_from_config
+from hil_sim.interferometer.vibrations import InstrumentVibrations, VibrationLine
 from prex_ctrl.config import Config
 
 # Margin of the phase screens beyond the pupils, m (interpolation and safety).

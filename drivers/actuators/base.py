@@ -21,8 +21,8 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from drivers.actuator_can_frames import Command, ControllerState, DelayLineFault
-from drivers.wire_error import WireError
+from drivers.wire.can_frames import Command, ControllerState, DelayLineFault
+from drivers.wire.errors import WireError
 
 __all__ = ["ActuatorBackend", "ActuatorStatus", "ActuatorTransportError", "MessageLedger"]
 
@@ -71,7 +71,7 @@ class ActuatorStatus:
 class MessageLedger:
     """Exact accounting of received messages: ``received == used + sum(dropped)``.
 
-    The rule of the telemetry `drivers.telemetry_wire.FrameLedger`, for any link whose
+    The rule of the telemetry `drivers.wire.ao.FrameLedger`, for any link whose
     decoding happens outside the ledger (the backends' status, the emulated nodes' commands).
     """
 
@@ -169,7 +169,7 @@ class ActuatorBackend(abc.ABC):
     -----
     The limits here are the last guard, in integer nanometres: a transmitted setpoint
     ``q`` always satisfies ``|q - c| <= s`` and ``|q - q_prev| <= max_step`` exactly. The
-    controller's `prex_ctrl.command_limits.CommandLimiter` normally keeps requests inside,
+    controller's `prex_ctrl.control.limits.CommandLimiter` normally keeps requests inside,
     so a clip is only counted when the request exceeds a limit by more than the wire's
     half-nanometre rounding. Before the first setpoint, the slew reference of a line is
     its reported position if a status has arrived, else ``centre_m``.

@@ -1,6 +1,6 @@
 """Piston-actuator backend on CAN (python-can): the frames of ``config/prex_actuator.dbc``.
 
-Setpoints and heartbeats are encoded with `drivers.actuator_can_frames.SetpointCodec`
+Setpoints and heartbeats are encoded with `drivers.wire.can_frames.SetpointCodec`
 (checksum included) and sent on a python-can bus; status frames of the backend's lines are
 received through acceptance filters and decoded by the same codec. Section 5 of
 ``docs/protocol.md`` is the contract.
@@ -14,9 +14,9 @@ from typing import Any
 
 import can
 
-from drivers.actuator_can_frames import Command, ControllerState, SetpointCodec
+from drivers.wire.can_frames import Command, ControllerState, SetpointCodec
 from drivers.actuators.base import ActuatorBackend, ActuatorStatus, ActuatorTransportError
-from drivers.wire_error import WireError
+from drivers.wire.errors import WireError
 
 __all__ = ["CanActuator"]
 

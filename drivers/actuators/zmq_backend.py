@@ -1,6 +1,6 @@
 """Piston-actuator backend on ZeroMQ: ``dl/<line>`` commands out, ``dls/<line>`` status in.
 
-The messages are those of `drivers.actuator_wire` (docs/protocol.md sections 3-4). The
+The messages are those of `drivers.wire.actuator` (docs/protocol.md sections 3-4). The
 node binds its command SUB and its status PUB ("Who binds"); this backend connects to both.
 """
 
@@ -13,8 +13,8 @@ from typing import Any
 
 import zmq
 
-from drivers.actuator_can_frames import Command, ControllerState
-from drivers.actuator_wire import decode_status_fields, encode_command, status_topic
+from drivers.wire.can_frames import Command, ControllerState
+from drivers.wire.actuator import decode_status_fields, encode_command, status_topic
 from drivers.actuators.base import ActuatorBackend, ActuatorStatus, ActuatorTransportError
 
 __all__ = ["ZmqActuator"]

@@ -2,7 +2,7 @@
 
 By default the plant (with its emulated RTC and delay-line node) and the controller run in
 separate processes and meet only on the real-time links (ZeroMQ ipc, the actuator on
-ZeroMQ): :func:`prex_ctrl.cli.hil_links.run_over_links`. ``--links tcp`` uses loopback TCP with
+ZeroMQ): :func:`prex_ctrl.hil.over_links.run_over_links`. ``--links tcp`` uses loopback TCP with
 CURVE keys made for the run, ``--actuator can`` a python-can bus between the processes, and
 ``--links in-process`` the single-process loop (:func:`run_closed_loop`); lock-stepped, all
 give the same figures for the same seed.
@@ -68,7 +68,7 @@ def _progress(label: str, seconds: float):
 
 
 def run(args: argparse.Namespace) -> int:
-    from prex_ctrl.cli.closed_loop import compare_modes, format_table
+    from prex_ctrl.hil.in_process import compare_modes, format_table
 
     if args.seconds < 5.0:
         raise ValueError(f"--seconds {args.seconds}: at least 5 s (the wind needs 2 s, the fade-in 0.5 s)")
@@ -119,10 +119,10 @@ def _slug(label: str) -> str:
 def _runner(links: str, actuator: str, record_dir: Path | None):
     """One mode's run for ``--links``; the open-loop run records its telemetry to ``record_dir``."""
     if links == "in-process":
-        from prex_ctrl.cli.closed_loop import run_closed_loop as run
+        from prex_ctrl.hil.in_process import run_closed_loop as run
         transport = {}
     else:
-        from prex_ctrl.cli.hil_links import run_over_links as run
+        from prex_ctrl.hil.over_links import run_over_links as run
         transport = {"transport": links, "actuator": actuator}
 
     def one_mode(config, mode, *args, step_observer=None, **kwargs):

@@ -1,10 +1,10 @@
 """``prex layers FILE``: the turbulent layers of one telescope's telemetry and the P-REx verdict.
 
 The covariance maps of the POL slopes at offsets up to 0.48 s, the layers tracked through
-them (:func:`prex_ctrl.layer_detection.detect_layers`: speed, direction and strength per
+them (:func:`prex_ctrl.estimation.layers.detection.detect_layers`: speed, direction and strength per
 layer) and the verdict of Perera et al. (2021) sec. 4.2: a single dominant layer (P-REx
 usable), multiple strong layers, or the single-layer wind fit's reason why not (e.g. a peak
-too central: a too slow layer or dome seeing; :func:`prex_ctrl.layer_detection.classify_wind`).
+too central: a too slow layer or dome seeing; :func:`prex_ctrl.estimation.layers.detection.classify_wind`).
 Where the recording carries the site monitor's wind (an ESO loop-data folder, or an AOT file
 written from one: ``ESO TEL AMBI WINDSP/WINDDIR``), the P-REx wind is compared with it as in
 the paper's figure 10 and as ``prex survey`` does (:func:`site_comparison`).
@@ -19,17 +19,17 @@ import sys
 
 import numpy as np
 
-from prex_ctrl.cli.site_wind import site_comparison
+from prex_ctrl.estimation.site_wind import site_comparison
 from prex_ctrl.cli.wind_command import json_safe, pol_slopes_of
-from prex_ctrl.covariance_map import covariance_maps
-from prex_ctrl.layer_detection import (
+from prex_ctrl.estimation.covariance.maps import covariance_maps
+from prex_ctrl.estimation.layers.detection import (
     LayerReport,
     classify_wind,
     default_layer_lags,
     detect_layers,
 )
-from prex_ctrl.subaperture_geometry import fully_illuminated_mask, wind_fit_inputs
-from prex_ctrl.wind_fit import WindEstimate, choose_binning, estimate_wind
+from prex_ctrl.estimation.subapertures import fully_illuminated_mask, wind_fit_inputs
+from prex_ctrl.estimation.wind_fit import WindEstimate, choose_binning, estimate_wind
 
 __all__ = ["analyse_layers", "format_table", "layers_dict", "register", "run"]
 
@@ -90,7 +90,7 @@ def analyse_layers(record, all_subapertures: bool = False) -> tuple[LayerReport,
     estimate : WindEstimate
         The single-layer wind with the layer triage (:func:`classify_wind`), fitted as
         ``prex wind`` and ``prex survey`` fit it: every valid subaperture at the centroid of
-        its lit part (:func:`prex_ctrl.subaperture_geometry.wind_fit_inputs`).
+        its lit part (:func:`prex_ctrl.estimation.subapertures.wind_fit_inputs`).
     maps : ndarray, shape (n_lags, 2N - 1, 2N - 1)
         Covariance maps, (m/m)^2, one per offset of ``lags``.
     lags : ndarray of int
@@ -195,7 +195,7 @@ def _site_line(estimate: WindEstimate, site: dict) -> str:
 def run(args: argparse.Namespace) -> int:
     import warnings
 
-    from drivers.telemetry_reader import read_telemetry_source
+    from drivers.files.reader import read_telemetry_source
 
     if args.maps < 2:
         raise ValueError(f"--maps {args.maps}: at least 2")
@@ -216,7 +216,7 @@ def run(args: argparse.Namespace) -> int:
 
         figure = str(plot_layer_montage(maps, lags, report, args.figure, title=args.file, max_maps=args.maps))
     if args.write_aot:
-        from prex_ctrl.cli.aot_estimates import write_estimate_aot
+        from prex_ctrl.reporting.aot_estimates import write_estimate_aot
         out = write_estimate_aot(source, estimate, args.write_aot, args.sky_rotation_deg)
         print(f"AOT with the layers: {out}", file=sys.stderr)
     if args.json:

@@ -1,7 +1,7 @@
 """``prex replay FILE...``: P-REx applied offline to recorded telemetry of several telescopes.
 
 One telemetry file per telescope (project NPZ or AOT FITS). Each file is streamed frame by
-frame through :class:`prex_ctrl.prex_pipeline.PrexPipeline` exactly as the controller runs in
+frame through :class:`prex_ctrl.estimation.pipeline.PrexPipeline` exactly as the controller runs in
 ``prex hil`` with the default ``controller`` settings (POL slopes, wind fit every second on the
 last 2 s from the fully illuminated subapertures, applied ``wind_fit_delay_s`` = 0.1 s after
 its window ends, Kalman filter, piston integration), one pipeline per telescope so that
@@ -12,7 +12,7 @@ is ``P_i - P_j`` for every pair of files given, in the order given.
 It is compared (Perera et al. 2021, figures 11-13 and the rms-at-1-Hz table) with
 
 - the truth, ``true_piston`` differences, when every file of the pair has it (simulations);
-- the fringe tracker's OPD when recorded: :mod:`hil_sim.recorder` stores the FT OPD of
+- the fringe tracker's OPD when recorded: :mod:`hil_sim.recording.recorder` stores the FT OPD of
   baseline (first telescope, telescope i) in the file of telescope i, so these are the
   baselines with the first file. The FT series is compared on its own time grid (the P-REx
   OPD interpolated to it): a 100 Hz FT has nothing to say above 50 Hz.
@@ -181,14 +181,14 @@ def replay(
     Parameters
     ----------
     records : sequence of TelemetryRecord
-        One per telescope (:func:`drivers.telemetry_reader.read_telemetry`).
+        One per telescope (:func:`drivers.files.reader.read_telemetry`).
     files : sequence of str
         Their file names (messages, output).
     start_s : float, optional
         Statistics start, s from the first frame (default: wind window + one fit
         interval + fit delay + :data:`FADE_S`).
     pipeline_options : dict, optional
-        Arguments of :class:`~prex_ctrl.prex_pipeline.PrexPipeline` over those of the default
+        Arguments of :class:`~prex_ctrl.estimation.pipeline.PrexPipeline` over those of the default
         ``controller`` section (window, fit interval, fit delay), which ``prex hil`` uses.
     progress : callable, optional
         Called with the fraction done, about once per second of data.
@@ -197,10 +197,10 @@ def replay(
     -------
     ReplayResult
     """
-    from prex_ctrl.cli.closed_loop import pipeline_settings
+    from prex_ctrl.hil.in_process import pipeline_settings
     from prex_ctrl.config import ControllerConfig
-    from prex_ctrl.prex_pipeline import PrexPipeline  # filterpy and scipy.stats: ~1 s, only when replaying
-    from prex_ctrl.subaperture_geometry import wind_fit_inputs
+    from prex_ctrl.estimation.pipeline import PrexPipeline  # filterpy and scipy.stats: ~1 s, only when replaying
+    from prex_ctrl.estimation.subapertures import wind_fit_inputs
 
     if len(records) != len(files) or not records:
         raise ValueError("replay: expected one file name per record, at least one")
@@ -390,7 +390,7 @@ def _progress(label: str) -> Callable[[float], None]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from drivers.telemetry_reader import read_telemetry
+    from drivers.files.reader import read_telemetry
 
     if len(set(args.files)) != len(args.files):
         raise ValueError(f"FILE: a file is given twice: {' '.join(args.files)}")

@@ -25,8 +25,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from prex_ctrl.cli.aot_estimates import write_estimate_aot
-from prex_ctrl.cli.site_wind import site_comparison
+from prex_ctrl.reporting.aot_estimates import write_estimate_aot
+from prex_ctrl.estimation.site_wind import site_comparison
 from prex_ctrl.cli.wind_command import json_safe, pol_slopes_of
 
 #: Columns of the CSV, in order.
@@ -132,8 +132,8 @@ def register(commands: argparse._SubParsersAction) -> None:
 
 def _reason(quality: str, classification: str) -> tuple[bool, str]:
     """Usable?, and why (module docstring)."""
-    from prex_ctrl.layer_detection import CLASS_MULTIPLE
-    from prex_ctrl.wind_fit import QUALITY_MULTIPLE_LAYERS, QUALITY_OK, QUALITY_TOO_CENTRAL
+    from prex_ctrl.estimation.layers.detection import CLASS_MULTIPLE
+    from prex_ctrl.estimation.wind_fit import QUALITY_MULTIPLE_LAYERS, QUALITY_OK, QUALITY_TOO_CENTRAL
 
     if quality == QUALITY_TOO_CENTRAL:
         return False, REASON_SLOW
@@ -161,10 +161,10 @@ def survey_source(path: str, options: SurveyOptions = SurveyOptions()) -> dict[s
     """
     import warnings
 
-    from drivers.telemetry_reader import read_telemetry_source
-    from prex_ctrl.layer_detection import classify_wind, detect_layers
-    from prex_ctrl.subaperture_geometry import wind_fit_inputs
-    from prex_ctrl.wind_fit import estimate_wind
+    from drivers.files.reader import read_telemetry_source
+    from prex_ctrl.estimation.layers.detection import classify_wind, detect_layers
+    from prex_ctrl.estimation.subapertures import wind_fit_inputs
+    from prex_ctrl.estimation.wind_fit import estimate_wind
 
     row: dict[str, Any] = {key: None for key in COLUMNS}
     row.update(path=path, usable=False)
@@ -398,7 +398,7 @@ def format_summary(summary: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from drivers.telemetry_reader import find_telemetry_sources
+    from drivers.files.reader import find_telemetry_sources
 
     options = SurveyOptions(start_s=args.start_s, duration_s=args.duration_s,
                             on_grid=args.on_grid,

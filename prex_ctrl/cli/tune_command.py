@@ -1,6 +1,6 @@
 """``prex tune``: the woofer gain and the P-REx crossover, designed on open-loop spectra.
 
-:func:`prex_ctrl.cli.closed_loop.tune_from_open_loop` (python-control loop models, gain
+:func:`prex_ctrl.hil.in_process.tune_from_open_loop` (python-control loop models, gain
 margin >= 2, phase margin >= 45 deg, least predicted residual) on
 
 - an open-loop run of the plant for the configuration (default), its true OPD and P-REx OPD
@@ -37,7 +37,7 @@ DESIGNS = ("woofer", "prex+woofer")
 
 @dataclass
 class OpenLoopSpectra:
-    """The open-loop series the tuner reads (a :class:`~prex_ctrl.cli.closed_loop.ClosedLoopResult`
+    """The open-loop series the tuner reads (a :class:`~prex_ctrl.hil.in_process.ClosedLoopResult`
     has the same attributes).
 
     Attributes
@@ -100,13 +100,13 @@ def register(commands: argparse._SubParsersAction) -> None:
 
 
 def _plant_spectra(config: Config, seconds: float, seed: int | None, progress) -> OpenLoopSpectra:
-    from prex_ctrl.cli.closed_loop import run_closed_loop
+    from prex_ctrl.hil.in_process import run_closed_loop
 
     return run_closed_loop(config, "open", seconds, seed=seed, progress=progress)
 
 
 def _telemetry_spectra(files: list[str], progress) -> OpenLoopSpectra:
-    from drivers.telemetry_reader import read_telemetry
+    from drivers.files.reader import read_telemetry
     from prex_ctrl.cli.replay_command import replay
 
     if len(files) < 2:
@@ -124,7 +124,7 @@ def _telemetry_spectra(files: list[str], progress) -> OpenLoopSpectra:
 
 def tune_designs(config: Config, spectra, noise_rms_m: float) -> dict:
     """Both designs on the same spectra: ``{"woofer": TuningResult, "prex+woofer": TuningResult}``."""
-    from prex_ctrl.cli.closed_loop import tune_from_open_loop
+    from prex_ctrl.hil.in_process import tune_from_open_loop
 
     return {mode: tune_from_open_loop(config, spectra, mode == "prex+woofer", noise_rms_m) for mode in DESIGNS}
 
@@ -165,9 +165,9 @@ def format_designs(designs: dict, baselines: list[str], source: str) -> str:
 def write_figures(designs: dict, spectra, config: Config, noise_rms_m: float, directory: str | Path) -> list[Path]:
     """Bode and rejection plots of both designs (``bode_<mode>.png``, ``rejection_<mode>.png``);
     the rejection plot with the woofer's input (the baselines' mean OPD PSD; with P-REx the OPD
-    less the high-passed P-REx OPD, :func:`prex_ctrl.loop_tuning.woofer_input_psd` with the
+    less the high-passed P-REx OPD, :func:`prex_ctrl.design.tuning.woofer_input_psd` with the
     P-REx error taken as uncorrelated, exact for a zero crossover) and the FT noise."""
-    from prex_ctrl.loop_tuning import woofer_input_psd
+    from prex_ctrl.design.tuning import woofer_input_psd
     from prex_ctrl.reporting.loop_plots import plot_bode, plot_rejection
     from prex_ctrl.reporting.replay_plots import whitened_psd
 
@@ -191,7 +191,7 @@ def write_figures(designs: dict, spectra, config: Config, noise_rms_m: float, di
 
 
 def run(args: argparse.Namespace) -> int:
-    from prex_ctrl.cli.closed_loop import ft_noise_rms_m
+    from prex_ctrl.hil.in_process import ft_noise_rms_m
 
     if not (math.isfinite(args.seconds) and args.seconds >= 5.0):
         raise ValueError(f"--seconds {args.seconds}: at least 5 s (the wind needs 2 s, the fade-in 0.5 s)")

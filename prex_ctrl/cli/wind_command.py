@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from prex_ctrl.pol_slopes import pol_slopes_batch
-from prex_ctrl.subaperture_geometry import wind_fit_inputs
-from prex_ctrl.wind_fit import WindEstimate, estimate_wind
+from prex_ctrl.estimation.pol import pol_slopes_batch
+from prex_ctrl.estimation.subapertures import wind_fit_inputs
+from prex_ctrl.estimation.wind_fit import WindEstimate, estimate_wind
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -96,7 +96,7 @@ def format_table(estimate: WindEstimate, file: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from drivers.telemetry_reader import read_telemetry_source
+    from drivers.files.reader import read_telemetry_source
 
     source = read_telemetry_source(args.file)
     record = source.record
@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     )
     print(wind_json(estimate, args.file) if args.json else format_table(estimate, args.file))
     if args.write_aot:
-        from prex_ctrl.cli.aot_estimates import write_estimate_aot
+        from prex_ctrl.reporting.aot_estimates import write_estimate_aot
         out = write_estimate_aot(source, estimate, args.write_aot, args.sky_rotation_deg)
         print(f"AOT with the estimate: {out}", file=sys.stderr)
     return 0

@@ -1,7 +1,7 @@
 """The report of a ``prex hil`` run: figures, ``summary.json`` and the open-loop telemetry, per setting.
 
 For every setting (e.g. ``"bright"``, ``"faint"``) the closed-loop runs of
-:func:`prex_ctrl.cli.closed_loop.compare_modes` (open loop, FT only, P-REx + FT) go into
+:func:`prex_ctrl.hil.in_process.compare_modes` (open loop, FT only, P-REx + FT) go into
 ``DIR/<setting>/``:
 
 - ``residual_opd.png``: residual OPD against time per mode, for the first and the last baseline;
@@ -37,8 +37,8 @@ from prex_ctrl.reporting import replay_plots as rp
 from prex_ctrl.reporting.loop_plots import plot_bode, plot_rejection
 
 if TYPE_CHECKING:  # the report only reads these
-    from hil_sim.recorder import TelemetryRecorder
-    from prex_ctrl.cli.closed_loop import ClosedLoopResult
+    from hil_sim.recording.recorder import TelemetryRecorder
+    from prex_ctrl.hil.in_process import ClosedLoopResult
     from prex_ctrl.config import Config
 
 __all__ = ["write_hil_report", "setting_summary"]
@@ -216,7 +216,7 @@ def write_hil_report(
     directory : str or path-like
         Output folder (created); one sub-folder per setting.
     summaries : mapping of str to sequence of ClosedLoopResult
-        Per setting, the runs of :func:`prex_ctrl.cli.closed_loop.compare_modes` (an
+        Per setting, the runs of :func:`prex_ctrl.hil.in_process.compare_modes` (an
         ``"open"`` run among them).
     telemetry : mapping of str to TelemetryRecorder, optional
         Per setting, the recorder that saw the open-loop run (``compare_modes(...,

@@ -26,7 +26,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from numpy.typing import ArrayLike, NDArray
 
-from prex_ctrl.spectra import (
+from prex_ctrl.estimation.spectra import (
     band_mean,
     coherence,
     default_nperseg,
@@ -58,7 +58,7 @@ _COLOURS = {"opd": "0.2", "prex": "C0", "residual": "C3"}
 def rms_above(f: ArrayLike, P: ArrayLike, f0: float) -> NDArray[np.float64]:
     """RMS of everything above ``f0`` of a one-sided PSD, ``sqrt(integral_f0^f_max P df)``.
 
-    The reverse cumulative rms (:func:`prex_ctrl.spectra.reverse_cumulative_rms`, rectangle
+    The reverse cumulative rms (:func:`prex_ctrl.estimation.spectra.reverse_cumulative_rms`, rectangle
     rule: bin k holds ``P[k] df`` over ``[f_k, f_k+1)``) evaluated at ``f0`` itself, the bin
     containing it counted in proportion, so the value does not jump with the resolution.
 
@@ -103,7 +103,7 @@ def whitened_psd(x: ArrayLike, fs: float, nperseg: int | None = None) -> tuple[N
     fs : float
         Sampling rate, Hz.
     nperseg : int, optional
-        Welch segment length; default :func:`prex_ctrl.spectra.default_nperseg` of T - 1.
+        Welch segment length; default :func:`prex_ctrl.estimation.spectra.default_nperseg` of T - 1.
 
     Returns
     -------
@@ -207,7 +207,7 @@ def compare_prex(
     reference : str
         Label of the reference (``"true"`` or ``"ft"``).
     nperseg : int, optional
-        Welch segment length; default :func:`prex_ctrl.spectra.default_nperseg` of T - 1.
+        Welch segment length; default :func:`prex_ctrl.estimation.spectra.default_nperseg` of T - 1.
 
     Returns
     -------
@@ -449,9 +449,9 @@ def plot_wind_history(
     Parameters
     ----------
     history : sequence of (time_s, estimates, state)
-        :attr:`prex_ctrl.prex_pipeline.PrexPipeline.fit_history`: per wind update its time,
-        the per-telescope :class:`~prex_ctrl.wind_fit.WindEstimate` and the aggregated
-        :class:`~prex_ctrl.wind_kalman.WindState` (or None), or a list of one state per
+        :attr:`prex_ctrl.estimation.pipeline.PrexPipeline.fit_history`: per wind update its time,
+        the per-telescope :class:`~prex_ctrl.estimation.wind_fit.WindEstimate` and the aggregated
+        :class:`~prex_ctrl.estimation.wind_kalman.WindState` (or None), or a list of one state per
         telescope (drawn in the telescope's colour).
     telescopes : sequence of str
         Telescope names, in the estimates' order.

@@ -1,0 +1,160 @@
+"""Fringe-tracker measurements on the wire (prex-wire 1, docs/protocol.md section 7).
+
+One fringe-tracker exposure travels as two ZeroMQ frames::
+
+    [b"ft", payload]
+
+with the payload a fixed little-endian struct ``"<4sHHqq"`` (magic ``b"PRXF"``, version 1,
+uint16 number of baselines B, int64 exposure counter, int64 timestamp of the exposure's end
+in ns) followed by B float64 residual OPDs in metres, baselines in the order of the pairs
+(i < j) of the configured telescopes. A new topic, so prex-wire stays at version 1.
+
+Nothing here opens a socket: the transport lives in the RTC client and emulator.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+# The buffer and magic/version checks are the protocol's shared rules ("General rules"):
+# reusing them keeps every prex-wire decoder checking in the same order.
+from drivers.wire.ao import VERSION, _as_buffer, _check_version
+from drivers.wire.errors import WireError
+
+__all__ = [
+    "FT_TOPIC",
+    "FT_MAGIC",
+    "FringeWireMeasurement",
+    "encode_fringe_measurement",
+    "decode_fringe_measurement",
+]
+
+FT_TOPIC = b"ft"
+FT_MAGIC = b"PRXF"
+
+_FT_FIXED = struct.Struct("<4sHHqq")  # magic, version, n_baselines, counter, timestamp_ns
+_FT_PARTS = 2
+_OPD_DTYPE = np.dtype("<f8")
+
+
+@dataclass(frozen=True)
+class FringeWireMeasurement:
+    """One decoded fringe-tracker exposure.
+
+    Attributes
+    ----------
+    counter : int
+        Exposure counter (int64, >= 0, +1 per exposure).
+    timestamp_ns : int
+        End of the exposure, ns since the Unix epoch (sender's clock).
+    opd_m : ndarray, shape (B,), float64
+        Residual OPD per baseline, m; baselines are the pairs (i < j) of the configured
+        telescopes in config order. A read-only view on the received payload (no copy).
+    """
+
+    counter: int
+    timestamp_ns: int
+    opd_m: np.ndarray
+
+
+def encode_fringe_measurement(counter: int, timestamp_ns: int, opd_m: Any) -> list[bytes]:
+    """Encode one fringe-tracker measurement as ``[b"ft", payload]``.
+
+    Parameters
+    ----------
+    counter : int
+        Exposure counter, 0 to 2**63 - 1.
+    timestamp_ns : int
+        End of the exposure, ns since the Unix epoch (int64).
+    opd_m : array_like, shape (B,)
+        Residual OPD per baseline, m; finite; B < 65536.
+
+    Returns
+    -------
+    list of bytes
+        The two ZeroMQ frames. The payload is a copy (B float64, a few dozen bytes).
+
+    Raises
+    ------
+    ValueError
+        On a negative or out-of-range integer, an OPD array that is not 1-D real, too
+        long, or not finite.
+    """
+    if not 0 <= int(counter) < 2**63:
+        raise ValueError(f"fringe counter {counter} must be a non-negative int64")
+    if not -(2**63) <= int(timestamp_ns) < 2**63:
+        raise ValueError(f"timestamp_ns {timestamp_ns} does not fit an int64")
+    opd = np.asarray(opd_m)
+    if opd.ndim != 1 or not (np.issubdtype(opd.dtype, np.floating) or np.issubdtype(opd.dtype, np.integer)):
+        raise ValueError(f"opd_m must be a 1-D real array, got shape {opd.shape} of {opd.dtype}")
+    if opd.size >= 2**16:
+        raise ValueError(f"opd_m has {opd.size} baselines, more than a uint16 counts")
+    opd = np.ascontiguousarray(opd, dtype=_OPD_DTYPE)
+    if not np.isfinite(opd).all():
+        raise ValueError("opd_m must be finite (no NaN or infinity on the wire)")
+    header = _FT_FIXED.pack(FT_MAGIC, VERSION, opd.size, int(counter), int(timestamp_ns))
+    return [FT_TOPIC, header + opd.tobytes()]
+
+
+def decode_fringe_measurement(parts: Sequence[Any]) -> FringeWireMeasurement:
+    """Decode one fringe-tracker message, without copying the OPDs.
+
+    Checks, in the order of docs/protocol.md ("Receiver obligations", section 7): parts
+    are byte buffers; topic and payload present (``missing frames``); topic is exactly
+    ``b"ft"`` (``bad topic``); magic and version (``truncated``, ``bad magic``,
+    ``unknown version``); frame count (``extra frames``); fixed part (``truncated``);
+    non-negative counter (``bad header``); payload length = 24 + 8 B (``shape mismatch``);
+    finite OPDs (``bad value``).
+
+    Parameters
+    ----------
+    parts : sequence of bytes-like or zmq.Frame
+        The received multipart message.
+
+    Returns
+    -------
+    FringeWireMeasurement
+
+    Raises
+    ------
+    WireError
+        On any malformed input, with its ``reason``; never any other exception.
+    """
+    try:
+        return _decode(parts)
+    except WireError:
+        raise
+    except Exception as exc:  # safety net: the contract is "only WireError escapes"
+        raise WireError("internal error", f"{type(exc).__name__}: {exc}") from exc
+
+
+def _decode(parts: Sequence[Any]) -> FringeWireMeasurement:
+    if isinstance(parts, (bytes, bytearray, memoryview, str)) or not hasattr(parts, "__len__"):
+        raise WireError("not bytes", "a multipart message is a sequence of byte buffers")
+    bufs = [_as_buffer(p) for p in parts]
+    if len(bufs) < _FT_PARTS:
+        raise WireError("missing frames", f"{len(bufs)} of {_FT_PARTS}")
+    if bytes(bufs[0]) != FT_TOPIC:
+        raise WireError("bad topic", repr(bytes(bufs[0][:40])))
+    payload = bufs[1]
+    _check_version(payload, FT_MAGIC)
+    if len(bufs) > _FT_PARTS:
+        raise WireError("extra frames", f"{len(bufs)} of {_FT_PARTS}")
+    if len(payload) < _FT_FIXED.size:
+        raise WireError("truncated", f"payload {len(payload)} bytes < {_FT_FIXED.size}")
+    _, _, n_baselines, counter, timestamp_ns = _FT_FIXED.unpack_from(payload, 0)
+    if counter < 0:
+        raise WireError("bad header", f"negative exposure counter {counter}")
+    expected = _FT_FIXED.size + n_baselines * _OPD_DTYPE.itemsize
+    if len(payload) != expected:
+        raise WireError("shape mismatch", f"payload {len(payload)} bytes for {n_baselines} baselines ({expected})")
+    opd = np.frombuffer(payload, dtype=_OPD_DTYPE, count=n_baselines, offset=_FT_FIXED.size)
+    if not np.isfinite(opd).all():
+        bad = int(np.flatnonzero(~np.isfinite(opd))[0])
+        raise WireError("bad value", f"OPD of baseline {bad} is {opd[bad]!r}")
+    return FringeWireMeasurement(counter, timestamp_ns, opd)

@@ -1,0 +1,470 @@
+"""The production loop: RTC telemetry in, P-REx + woofer, delay-line setpoints out.
+
+:class:`ControllerNode` wires the controller core (:class:`PrexPipeline`,
+:class:`TwoStageController`) to the real-time links of ``config.links``: an
+:class:`drivers.rtc_client.RTCClient` (AO frames, FT measurements, static data), an actuator
+backend from the driver registry (``zmq``, ``can``, ``virtual``) and a status PUB (JSON,
+docs/protocol.md section 6). The same code runs against the HIL plant (``prex hil``) and
+against a telescope (``prex run``): only the endpoints and driver names in the config differ.
+
+Policy, per event:
+
+- a complete AO frame set -> P-REx update -> setpoints -> actuator (one command per frame);
+- an FT measurement -> woofer update (applied with the next frame's setpoints);
+- telemetry stalled longer than ``links.stall_timeout_s`` -> the tweeter is frozen (no
+  frames, no increments) and the actuator holds its position; the first new frame set
+  resumes tracking;
+- an actuator alarm (send failures beyond the retries, bus-off, a silent or faulty line)
+  -> the backend is in its safe state; the loop keeps receiving and reporting, commands
+  are refused until a fault reset;
+- on close the actuator is left holding (or safe after a fault).
+
+Time inside the controller, the actuator backend's clock included, is
+``frame_counter / frame_rate`` (the counter is authoritative, DESIGN.md), so a lock-stepped HIL
+run is the in-process run of the same seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from itertools import combinations
+
+import numpy as np
+
+from prex_ctrl.hil.in_process import make_controller, pipeline_settings
+from prex_ctrl.cli.wind_command import json_safe
+from prex_ctrl.config import Config
+from prex_ctrl.estimation.pol import slopes_to_m_per_m
+from prex_ctrl.estimation.pipeline import PrexPipeline
+from prex_ctrl.estimation.subapertures import wind_fit_inputs
+from prex_ctrl.estimation.wind_fit_runner import warm_up_slopes
+
+PROTOCOL = "prex-wire 1"
+#: Wind updates the pipeline keeps when the node does not record (one a second: the last 10 s; the status stream carries each).
+FIT_HISTORY_UNRECORDED = 10
+
+
+@dataclass
+class ControllerLog:
+    """What the controller did, frame by frame (for the closed-loop table and reports)."""
+
+    frame_counter: list[int] = field(default_factory=list)
+    setpoints_m: list[np.ndarray] = field(default_factory=list)
+    pistons_m: list[np.ndarray] = field(default_factory=list)
+    gate_weight: list[float] = field(default_factory=list)
+    step_s: list[float] = field(default_factory=list)
+
+
+class RTCRestartError(ConnectionError):
+    """The RTC restarted in a way the running controller cannot follow (new static data).
+
+    A ConnectionError, as the RTC link's own errors: ``prex run`` reports it in one line.
+    """
+
+
+def static_changes(before, after) -> list[str]:
+    """What differs between two telescopes' static data that the P-REx pipeline depends on.
+
+    Parameters
+    ----------
+    before, after : drivers.wire.ao.StaticData
+
+    Returns
+    -------
+    list of str
+        The names of the fields that changed (empty: the same geometry and timing).
+    """
+    out = []
+    for name in ("subap_mask", "interaction_matrix"):
+        a, b = getattr(before, name), getattr(after, name)
+        if a.shape != b.shape or not np.array_equal(a, b):
+            out.append(name)
+    for name in ("frame_rate_hz", "subap_pitch_m", "loop_delay_frames", "slope_units"):
+        if getattr(before, name) != getattr(after, name):
+            out.append(f"{name} {getattr(before, name)!r} -> {getattr(after, name)!r}")
+    return out
+
+
+class ControllerNode:
+    """The two-stage controller on the real-time links of ``config.links``.
+
+    Parameters
+    ----------
+    config : Config
+        Telescope names (``array.telescopes``), telescope geometry (the subapertures' lit-area
+        centroids), delay lines and links.
+    mode : {"open", "woofer", "prex+woofer"}
+        Controller mode.
+    woofer_gain : float
+        Woofer integrator gain.
+    crossover_hz : float
+        Tweeter/woofer crossover, Hz.
+    pipeline_options, controller_options : dict, optional
+        Further arguments of :class:`PrexPipeline` and :class:`TwoStageController`.
+    context : zmq.Context, optional
+        ZeroMQ context (default: a new one, terminated on close).
+    record : bool
+        Keep the per-frame :class:`ControllerLog` and every wind update (HIL runs); off for the
+        production loop, whose memory must stay flat over a night: it keeps the last
+        :data:`FIT_HISTORY_UNRECORDED` wind updates.
+    """
+
+    def __init__(self, config: Config, mode: str, woofer_gain: float, crossover_hz: float, *,
+                 pipeline_options: dict | None = None, controller_options: dict | None = None,
+                 context=None, record: bool = True) -> None:
+        import zmq
+
+        from drivers.actuators import open_actuator
+        from drivers.rtc_client import RTCClient
+        from drivers.zmq_security import LinkSecurity, secure_server, start_authenticator
+
+        self.config = config
+        links = config.links
+        self.names = [t.name for t in config.array.telescopes]
+        self._own_context = context is None
+        self.context = zmq.Context() if context is None else context
+        self.security = LinkSecurity(**dataclasses.asdict(links.security))
+        self.rtc = RTCClient(
+            links.telemetry_endpoint, links.static_endpoint, self.names, security=self.security,
+            context=self.context, stall_timeout_s=links.stall_timeout_s,
+            request_timeout_s=links.request_timeout_s, request_retries=links.request_retries,
+            fringe_endpoint=links.fringe_endpoint)
+        try:
+            static = [self.rtc.fetch_static(name) for name in self.names]
+        except BaseException:  # no RTC (yet): release the sockets before the caller retries
+            self.rtc.close()
+            if self._own_context:
+                self.context.term()
+            raise
+        ref = static[0]
+        for name, s in zip(self.names[1:], static[1:]):
+            if not (np.array_equal(s.subap_mask, ref.subap_mask) and np.array_equal(s.interaction_matrix,
+                                                                                    ref.interaction_matrix)):
+                raise ValueError(f"telescope {name}: subaperture mask or interaction matrix differs from "
+                                 f"{self.names[0]}'s; one P-REx pipeline needs them equal")
+        self.frame_rate_hz = float(ref.frame_rate_hz)
+        if abs(self.frame_rate_hz - config.ao.frame_rate_hz) > 1e-9 * self.frame_rate_hz:
+            raise ValueError(f"the RTC runs at {self.frame_rate_hz} Hz but ao.frame_rate_hz is "
+                             f"{config.ao.frame_rate_hz} Hz")
+        self.slope_units = ref.slope_units
+        self.static = static  # what the pipeline was built for: an RTC restart must serve the same
+        tel = config.telescope
+        options = {**pipeline_settings(config.controller),
+                   "fit_history_limit": None if record else FIT_HISTORY_UNRECORDED, **(pipeline_options or {})}
+        runner = options.pop("fit_runner", config.controller.wind_fit_runner)
+        options["wind_options"] = {**wind_fit_inputs(ref.subap_mask, tel.diameter_m, tel.central_obstruction_m),
+                                   **options.get("wind_options", {})}
+
+        def pipeline(runner: str) -> PrexPipeline:
+            return PrexPipeline(len(self.names), ref.interaction_matrix, ref.subap_mask,
+                                ref.loop_delay_frames, self.frame_rate_hz, ref.subap_pitch_m,
+                                fit_runner=runner, **options)
+
+        with pipeline("inline") as throwaway:  # compile now, not mid-loop
+            _warm_up(throwaway, ref.subap_mask, ref.interaction_matrix.shape[1])
+        self.pipeline = pipeline(runner)
+        self.actuator = None
+        self._authenticator = None
+        self.status_socket = None
+        try:
+            self.mode = mode
+            self.controller = make_controller(config, mode, woofer_gain, crossover_hz, **(controller_options or {}))
+            dl = config.delay_line
+            actuator_options: dict = {
+                "stroke_m": dl.carriage_stroke_m + dl.piezo_stroke_m,
+                "max_step_m": dl.slew_rate_m_s / self.frame_rate_hz,
+                "send_retries": links.send_retries,
+                "status_timeout_s": links.actuator_status_timeout_s,
+            }
+            if links.actuator == "zmq":
+                actuator_options.update(command_endpoint=links.actuator_command_endpoint,
+                                        status_endpoint=links.actuator_status_endpoint,
+                                        security=self.security, context=self.context)
+            elif links.actuator == "can":
+                actuator_options.update(interface=links.can.interface, channel=links.can.channel,
+                                        bus_options=links.can.bus_options)
+            self.actuator = open_actuator(links.actuator, lines=config.delay_line_indices, **actuator_options)
+            if self.security.curve:  # the status PUB is a server: only authorised displays may listen
+                self._authenticator = start_authenticator(self.context, self.security)
+            self.status_socket = self.context.socket(zmq.PUB)
+            self.status_socket.setsockopt(zmq.LINGER, 0)
+            secure_server(self.status_socket, links.status_endpoint, self.security)
+            self.status_socket.bind(links.status_endpoint)
+        except BaseException:  # release what was opened: the lines, the worker, the sockets
+            if self.actuator is not None:
+                self.actuator.close()
+            self._release()
+            raise
+        self._status_period_s = 1.0 / links.status_rate_hz
+        self._busy_poll = bool(links.busy_poll)
+        self._next_status = 0.0
+        self.frozen = False
+        self.freezes = 0
+        self.last_counter: int | None = None
+        #: The frame index of the last set acted on: the counter, continued across RTC restarts.
+        self.last_frame_index: int | None = None
+        self._index_offset = 0          # frame index - frame counter (changes at an RTC restart)
+        self._last_timestamp_ns = 0     # the last set's exposure time, ns
+        self._last_set_wall = 0.0       # and when it was acted on, s (time.monotonic)
+        self.rtc_restarts = 0
+        self.log = ControllerLog()
+        self.record = bool(record)
+        self._last_setpoints = np.zeros(len(self.names))
+        self._last_pistons = np.zeros(len(self.names))
+        self._started = False
+
+    # ------------------------------------------------------------------ start-up
+
+    def wait_ready(self, timeout_s: float = 30.0, should_stop: Callable[[], bool] | None = None) -> None:
+        """Hold every delay line until each has answered (the links are up both ways).
+
+        Returns early, lines not all answered, once ``should_stop()`` is true (e.g. the
+        process serving them has exited).
+        """
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if should_stop is not None and should_stop():
+                return
+            self.actuator.hold("start-up")
+            # Wait for this hold's echo before sending another: a node that is busy (a plant
+            # compiling its kernels) must not be flooded, nor the echo chased for ever.
+            resend = min(deadline, time.monotonic() + 0.25)
+            while time.monotonic() < resend:
+                self.actuator.poll_status(timeout_s=0.01)
+                if self.actuator.in_sync():  # every line echoed the last command: both ways are up
+                    return
+        raise TimeoutError(f"delay lines {self.actuator.lines} did not answer within {timeout_s} s "
+                           f"(links.actuator = {self.config.links.actuator!r})")
+
+    # ------------------------------------------------------------------ loop
+
+    def step(self, timeout_s: float) -> bool:
+        """Handle at most one event; True if an AO frame set was acted on."""
+        from drivers.wire.fringe import FringeWireMeasurement
+        from drivers.rtc_client import FrameSet
+
+        event = self._receive(timeout_s)
+        now = time.monotonic()
+        acted = False
+        if isinstance(event, FringeWireMeasurement):
+            self.controller.on_fringe_measurement(event.opd_m)
+        elif isinstance(event, FrameSet):
+            self._on_frame_set(event)
+            acted = True
+        if not acted and not self.frozen and self.rtc.stalled:
+            # No telemetry: nothing to predict from; hold rather than extrapolate.
+            self.frozen = True
+            self.freezes += 1
+            self.actuator.hold("telemetry stalled")
+        self.actuator.poll_status(timeout_s=0.0)
+        if now >= self._next_status:
+            self._publish_status()
+            self._next_status = now + self._status_period_s
+        return acted
+
+    def _receive(self, timeout_s: float):
+        """The RTC client's next event; with ``links.busy_poll`` by spinning, not sleeping."""
+        if not self._busy_poll:
+            return self.rtc.receive(timeout_s)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            event = self.rtc.receive(0.0)
+            if event is not None or time.monotonic() >= deadline:
+                return event
+
+    def _on_frame_set(self, frames) -> None:
+        t0 = time.perf_counter()
+        if not self._started:
+            self.controller.start()
+            self._started = True
+        elif frames.restarted:
+            self._on_rtc_restart(frames)
+        self.frozen = False
+        res = np.stack([frames.frames[name].residual_slopes for name in self.names])
+        if self.slope_units != "rad":
+            res = slopes_to_m_per_m(res, self.slope_units, self.config.wfs.pixel_scale_arcsec)
+        cmd = np.stack([frames.frames[name].commands for name in self.names])
+        index = frames.frame_counter + self._index_offset
+        t = index / self.frame_rate_hz
+        out = self.pipeline.on_frames(res, cmd, t)
+        if self.mode == "prex+woofer":
+            sp = self.controller.on_ao_frame(out.pistons, quality=out.quality, wind_state=out.wind_state, now_s=t)
+        else:
+            sp = self.controller.on_ao_frame(None)
+        # The actuator's clock (heartbeats, silent-line timeout) is the frame clock too: a
+        # lock-stepped plant's node reports on simulated time, and a telemetry stall (no
+        # frames, lines holding) must not read as a silent actuator.
+        self.actuator.send(sp, now_s=t)
+        self.last_counter = frames.frame_counter
+        self.last_frame_index = index
+        self._last_timestamp_ns = frames.timestamp_ns
+        self._last_set_wall = time.monotonic()
+        self._last_setpoints = np.asarray(sp, dtype=float)
+        self._last_pistons = np.asarray(out.pistons, dtype=float)
+        if not self.record:
+            return
+        log = self.log
+        log.step_s.append(time.perf_counter() - t0)
+        log.frame_counter.append(index)
+        log.setpoints_m.append(np.array(sp, dtype=float))
+        log.pistons_m.append(np.asarray(out.pistons, dtype=float))
+        log.gate_weight.append(self.controller.gate.weight if self.mode == "prex+woofer" else 0.0)
+
+    def run(self, until_counter: int | None = None, duration_s: float | None = None,
+            should_stop: Callable[[], bool] | None = None, idle_timeout_s: float | None = None) -> None:
+        """Run until the frame of index ``until_counter`` (the frame counter, continued across
+        RTC restarts: :attr:`last_frame_index`) was acted on, ``duration_s`` passed,
+        ``should_stop()`` or no telemetry for ``idle_timeout_s`` (after the first frame)."""
+        start = time.monotonic()
+        last_frame = start
+        while True:
+            if self.step(timeout_s=0.01):
+                last_frame = time.monotonic()
+                if (until_counter is not None and self.last_frame_index is not None
+                        and self.last_frame_index >= until_counter):
+                    return
+            now = time.monotonic()
+            if duration_s is not None and now - start >= duration_s:
+                return
+            if should_stop is not None and should_stop():
+                return
+            if idle_timeout_s is not None and self._started and now - last_frame > idle_timeout_s:
+                return
+
+    def _on_rtc_restart(self, frames) -> None:
+        """The RTC's stream began again (docs/protocol.md section 8): check, re-clock, restart P-REx.
+
+        Raises
+        ------
+        RTCRestartError
+            If the RTC's static data cannot be fetched or differ from what the pipeline was
+            built for; the lines are then holding.
+        """
+        from drivers.rtc_client import RTCLinkError
+
+        self.rtc_restarts += 1
+        try:
+            changed = [f"{name}: {what}" for name, before in zip(self.names, self.static)
+                       for what in static_changes(before, self.rtc.fetch_static(name))]
+        except RTCLinkError as exc:
+            self.actuator.hold("RTC restarted, static data unavailable")
+            raise RTCRestartError(f"the RTC restarted and its static data could not be fetched: {exc}") from exc
+        if changed:
+            self.actuator.hold("RTC restarted with other static data")
+            raise RTCRestartError("the RTC restarted with other static data (" + "; ".join(changed)
+                                  + "): the controller must be restarted for the new geometry")
+        # The exposure times bridge the outage (the RTC's clock runs on while its counter
+        # starts again); the wall clock only if they do not increase.
+        rate = self.frame_rate_hz
+        elapsed_s = (frames.timestamp_ns - self._last_timestamp_ns) * 1e-9
+        if not elapsed_s > 0:
+            elapsed_s = time.monotonic() - self._last_set_wall
+        index = self.last_frame_index + max(1, round(elapsed_s * rate))
+        self._index_offset = index - frames.frame_counter
+        self.pipeline.reset()
+        self.controller.restart_tweeter()
+
+    def drain(self, quiet_s: float = 0.2) -> None:
+        """Handle whatever is still queued, until the links have been quiet for ``quiet_s``."""
+        quiet_since = time.monotonic()
+        while time.monotonic() - quiet_since < quiet_s:
+            before = self.rtc.counters()
+            self.step(timeout_s=0.02)
+            if self.rtc.counters() != before:
+                quiet_since = time.monotonic()
+
+    # ------------------------------------------------------------------ status
+
+    def verdict(self) -> str:
+        """``ok``, ``frozen`` or ``safe`` (with the reason), as in the status message."""
+        if self.actuator.state == "safe":
+            reason = self.actuator.alarms[-1] if self.actuator.alarms else "fault"
+            return f"safe: {reason}"
+        if self.frozen:
+            return "frozen: telemetry stalled"
+        return "ok"
+
+    def status(self) -> dict:
+        """The status object of docs/protocol.md section 6."""
+        wind = {}
+        for name, est in zip(self.names, self.pipeline.estimates):
+            if est is not None:
+                wind[name] = {key: float(getattr(est, key)) for key in (
+                    "speed_m_s", "direction_deg", "vx_m_s", "vy_m_s", "speed_err_m_s", "direction_err_deg")}
+                wind[name]["quality"] = est.quality
+        setpoints, pistons = self._last_setpoints, self._last_pistons
+        predicted = {f"{self.names[i]}-{self.names[j]}": float(pistons[i] - pistons[j])
+                     for i, j in combinations(range(len(self.names)), 2)}
+        return {
+            "protocol": PROTOCOL,
+            "timestamp_ns": time.time_ns(),
+            "frame_counter": -1 if self.last_counter is None else int(self.last_counter),
+            "verdict": self.verdict(),
+            "wind": wind,
+            "predicted_opd_m": predicted,
+            "commands_m": {str(line): float(v) for line, v in zip(self.actuator.lines, setpoints)},
+            "counters": {"rtc": self.rtc.counters(), "actuator": self.actuator.counters(),
+                         "freezes": self.freezes, "rtc restarts": self.rtc_restarts,
+                         "alarms": list(self.actuator.alarms),
+                         "controller": self.controller.counters, "wind fits": self.wind_fit_counters()},
+        }
+
+    def wind_fit_counters(self) -> dict:
+        """Where the wind fits ran, how many, how many fell back inline, the longest wait (s)."""
+        pipeline = self.pipeline
+        runner = pipeline.fit_runner
+        return {"runner": runner.kind, "fits": pipeline.fit_count, "fallbacks": int(runner.fallbacks),
+                "fallback reasons": list(getattr(runner, "fallback_reasons", []))[-3:],
+                "longest wait s": pipeline.longest_fit_wait_s}
+
+    def _publish_status(self) -> None:
+        import zmq
+        try:
+            self.status_socket.send_multipart([b"status", json.dumps(json_safe(self.status())).encode()],
+                                              flags=zmq.NOBLOCK)
+        except zmq.Again:  # a slow display must never stall the loop
+            pass
+
+    # ------------------------------------------------------------------ shutdown
+
+    def close(self) -> None:
+        """Leave the actuator holding (or safe), close the links."""
+        try:
+            self.actuator.close()
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        """Stop the wind-fit worker and close the sockets (not the actuator)."""
+        self.pipeline.close()
+        self.rtc.close()
+        if self.status_socket is not None:
+            self.status_socket.close(linger=0)
+        if self._authenticator is not None:  # its ZAP socket would block term()
+            self._authenticator.stop()
+        if self._own_context:
+            self.context.term()
+
+    def __enter__(self) -> ControllerNode:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _warm_up(pipeline: PrexPipeline, subap_mask: np.ndarray, n_commands: int) -> None:
+    """Run a throwaway pipeline to its first wind fit on a synthetic moving field.
+
+    numba compiles the covariance and fit kernels on their first call (seconds on a cold
+    cache); inside the loop that would stall one frame for that long.
+    """
+    frames = pipeline.window_frames + pipeline.fit_delay_frames + 1
+    slopes = warm_up_slopes(subap_mask, frames)
+    commands = np.zeros((pipeline.n_telescopes, n_commands))
+    for k in range(frames):
+        pipeline.on_frames(np.broadcast_to(slopes[k], (pipeline.n_telescopes, *slopes.shape[1:])), commands,
+                           k * pipeline.dt)
