@@ -572,6 +572,28 @@ class LinksConfig:
 
 
 @dataclass(frozen=True)
+class ActuatorLimitsConfig:
+    """What the real delay-line actuator accepts: the controller's safety limits.
+
+    These are the limits of the hardware the commands go to, set by the controller's side
+    (``[actuator_limits]``), not read from the simulated delay line's model (``[delay_line]``):
+    the two are different things that the default presets happen to set alike.
+
+    Attributes
+    ----------
+    stroke_m : float
+        Total accepted stroke of the OPD setpoint, m (commands are clipped to +-stroke_m / 2
+        about the centre).
+    slew_rate_m_s : float
+        Largest accepted rate of change of the setpoint, m/s (per command period:
+        slew_rate_m_s / frame rate).
+    """
+
+    stroke_m: float = _positive()
+    slew_rate_m_s: float = _positive()
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration of a run."""
 
@@ -584,6 +606,7 @@ class Config:
     array: ArrayConfig
     delay_line: DelayLineConfig
     fringe_tracker: FringeTrackerConfig
+    actuator_limits: ActuatorLimitsConfig
     vibrations: VibrationsConfig = field(default_factory=VibrationsConfig)
     links: LinksConfig = field(default_factory=LinksConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)

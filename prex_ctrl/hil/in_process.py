@@ -200,12 +200,11 @@ def make_pipeline(plant: HILPlant, **options) -> PrexPipeline:
 
 def make_controller(config: Config, mode: str, woofer_gain: float, crossover_hz: float,
                     **options) -> TwoStageController:
-    """The two-stage controller for the plant's delay lines (stroke and slew from the config)."""
-    dl = config.delay_line
+    """The two-stage controller for the delay lines (stroke and slew: ``config.actuator_limits``)."""
     return TwoStageController(
         n_telescopes=len(config.array.telescopes), ao_rate_hz=config.ao.frame_rate_hz,
         ft_rate_hz=config.fringe_tracker.rate_hz, woofer_gain=woofer_gain, crossover_hz=crossover_hz,
-        stroke_m=dl.carriage_stroke_m + dl.piezo_stroke_m, slew_m_s=dl.slew_rate_m_s, mode=mode, **options)
+        stroke_m=config.actuator_limits.stroke_m, slew_m_s=config.actuator_limits.slew_rate_m_s, mode=mode, **options)
 
 
 def _settle_default(pipeline: PrexPipeline, fade_time_s: float) -> float:

@@ -173,10 +173,10 @@ class ControllerNode:
         try:
             self.mode = mode
             self.controller = make_controller(config, mode, woofer_gain, crossover_hz, **(controller_options or {}))
-            dl = config.delay_line
+            limits = config.actuator_limits
             actuator_options: dict = {
-                "stroke_m": dl.carriage_stroke_m + dl.piezo_stroke_m,
-                "max_step_m": dl.slew_rate_m_s / self.frame_rate_hz,
+                "stroke_m": limits.stroke_m,
+                "max_step_m": limits.slew_rate_m_s / self.frame_rate_hz,
                 "send_retries": links.send_retries,
                 "status_timeout_s": links.actuator_status_timeout_s,
             }

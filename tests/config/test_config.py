@@ -116,3 +116,12 @@ def test_a_relative_base_is_found_next_to_the_file_that_names_it(tmp_path, monke
     monkeypatch.chdir(tmp_path)  # not the files' folder
     config = load_config(site / "night.toml")
     assert config.atmosphere.r0_m == 0.15 and config.simulation.seed == 7
+
+
+@pytest.mark.parametrize("preset", preset_names())
+def test_controller_limits_agree_with_the_plant_delay_line(preset):
+    """The controller's limits are its own keys; in the presets they match the plant's delay line."""
+    config = load_config(preset)
+    line = config.delay_line
+    assert config.actuator_limits.stroke_m == pytest.approx(line.carriage_stroke_m + line.piezo_stroke_m)
+    assert config.actuator_limits.slew_rate_m_s == pytest.approx(line.slew_rate_m_s)
