@@ -33,11 +33,11 @@ from prex_ctrl.hil.in_process import (
     make_pipeline,
     run_closed_loop,
 )
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 
 
 def step_timing(frames: int) -> None:
-    cfg = load_config("vlti_gravity", overrides={"simulation.duration_s": 3.0})
+    cfg = load_plant_config("vlti_gravity", overrides={"simulation.duration_s": 3.0})
     plant = HILPlant(cfg)
     res, cmd = [], []
     for _ in range(plant.n_ticks):
@@ -86,7 +86,7 @@ def main() -> None:
     args = parser.parse_args()
     if not args.skip_tables:
         for preset, label in (("vlti_gravity", "bright FT (1 kHz)"), ("fringe_tracker_faint", "faint FT (100 Hz)")):
-            cfg = load_config(preset, overrides={"simulation.duration_s": args.seconds})
+            cfg = load_plant_config(preset, overrides={"simulation.duration_s": args.seconds})
             t0 = time.perf_counter()
             results = compare_modes(cfg, args.seconds)
             print(f"\n{preset}: {label}, single ground layer 10 m/s, seed {cfg.simulation.seed}, "
@@ -98,7 +98,7 @@ def main() -> None:
                   f"{np.round(prex.prex_coherence(1.0, 3.0), 3).tolist()}")
             print("P-REx vs FT-measured OPD coherence (open loop), 0.2-1 Hz: "
                   f"{np.round(prex.prex_coherence(0.2, 1.0, against='ft'), 3).tolist()}")
-        cfg = load_config("vlti_vibrations", overrides={"simulation.duration_s": args.seconds})
+        cfg = load_plant_config("vlti_vibrations", overrides={"simulation.duration_s": args.seconds})
         vib = run_closed_loop(cfg, "open", args.seconds)
         print("\nvlti_vibrations (open loop): P-REx vs FT-measured OPD coherence, 0.2-1 Hz "
               f"{np.round(vib.prex_coherence(0.2, 1.0, against='ft'), 3).tolist()}, 1-3 Hz "

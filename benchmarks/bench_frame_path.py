@@ -57,7 +57,7 @@ from hil_sim.nodes.delay_line_node_can import CanDelayLineNode
 from hil_sim.nodes.delay_line_node_zmq import ZmqDelayLineNode
 from hil_sim.plant import HILPlant
 from hil_sim.nodes.rtc_emulator import EmulatedRTC
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 
 #: Frames (or sends) run before timing starts: caches, numba-free paths and zmq pipes warm up.
 _WARM_UP = 200
@@ -99,9 +99,9 @@ def _endpoint(transport: str) -> str:
 
 def plant_frames(n_telescopes: int) -> tuple[HILPlant, dict[str, tuple[np.ndarray, np.ndarray]]]:
     """A ``vlti_gravity`` plant with its first ``n_telescopes`` UTs and one AO frame of each."""
-    base = load_config("vlti_gravity")
+    base = load_plant_config("vlti_gravity")
     telescopes = [dataclasses.asdict(t) for t in base.array.telescopes[:n_telescopes]]
-    config = load_config("vlti_gravity", overrides={"array.telescopes": telescopes, "simulation.duration_s": 1.0})
+    config = load_plant_config("vlti_gravity", overrides={"array.telescopes": telescopes, "simulation.duration_s": 1.0})
     plant = HILPlant(config, seed=1)
     frames: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     while len(frames) < n_telescopes:

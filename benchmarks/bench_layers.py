@@ -28,7 +28,7 @@ import numpy as np
 from timing import timed
 
 from hil_sim.plant import HILPlant
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 from prex_ctrl.estimation.covariance.maps import covariance_maps
 from prex_ctrl.estimation.layers.detection import (
     default_layer_lags,
@@ -40,7 +40,7 @@ from prex_ctrl.estimation.wind_fit import default_binning
 
 def open_loop_slopes(preset: str, seconds: float, seed: int = 1) -> tuple[list[np.ndarray], HILPlant]:
     """Noiseless WFS slopes (T, 2, N, N) of every UT (equal to the POL slopes of the noiseless plant)."""
-    plant = HILPlant(load_config(preset, overrides={"simulation.duration_s": seconds, "simulation.seed": seed}))
+    plant = HILPlant(load_plant_config(preset, overrides={"simulation.duration_s": seconds, "simulation.seed": seed}))
     rate = plant.config.ao.frame_rate_hz
     wfs = plant.telescopes[0].wfs
     n_frames = round(seconds * rate)

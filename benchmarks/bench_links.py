@@ -73,7 +73,7 @@ import zmq
 from drivers.wire.can_frames import Command
 from drivers.wire.actuator import decode_command
 from drivers.wire.errors import WireError
-from prex_ctrl.config import Config, load_config
+from hil_sim.config import PlantConfig, load_plant_config
 
 #: After the last frame the node is polled until no command came for this long (a controller
 #: that fell behind works off its queue and those answers are stamped too), s ...
@@ -238,7 +238,7 @@ class ControllerProbe:
 # ---------------------------------------------------------------------- plant side (child process)
 
 
-def _plant_source(config: Config, seconds: float, out_path: str) -> None:
+def _plant_source(config: PlantConfig, seconds: float, out_path: str) -> None:
     """Child process: the real-time :class:`PlantNode`, instrumented; results to ``out_path``."""
     from hil_sim.nodes.plant_node import PlantNode
 
@@ -296,7 +296,7 @@ class ReplayRTC:
     the telemetry across a cycle boundary.
     """
 
-    def __init__(self, config: Config, record_s: float, seed: int | None = None) -> None:
+    def __init__(self, config: PlantConfig, record_s: float, seed: int | None = None) -> None:
         from hil_sim.nodes.plant_node import link_security, open_delay_line_node
         from hil_sim.plant import HILPlant
         from hil_sim.nodes.rtc_emulator import EmulatedRTC
@@ -393,7 +393,7 @@ class ReplayRTC:
             self.context.term()
 
 
-def _replay_source(config: Config, seconds: float, out_path: str, record_s: float) -> None:
+def _replay_source(config: PlantConfig, seconds: float, out_path: str, record_s: float) -> None:
     """Child process: :class:`ReplayRTC` with the same instrumentation; results to ``out_path``."""
     replay = ReplayRTC(config, record_s)
     try:
@@ -410,7 +410,7 @@ def _replay_source(config: Config, seconds: float, out_path: str, record_s: floa
              overflow=stamps.overflow, counters=json.dumps(counters, default=str))
 
 
-def _plant_process(source: str, config: Config, seconds: float, out_path: str, record_s: float) -> None:
+def _plant_process(source: str, config: PlantConfig, seconds: float, out_path: str, record_s: float) -> None:
     """Spawn target of the plant side."""
     if source == "plant":
         _plant_source(config, seconds, out_path)
@@ -423,7 +423,7 @@ def _plant_process(source: str, config: Config, seconds: float, out_path: str, r
 # ---------------------------------------------------------------------- wire floor (no controller)
 
 
-def _floor_plant(config: Config, rounds: int, out_path: str) -> None:
+def _floor_plant(config: PlantConfig, rounds: int, out_path: str) -> None:
     """Child process of ``floor``: publish one AO-sized message per telescope, time the answer.
 
     The sockets are those of the run (XPUB telemetry and SUB command bound here, the same
@@ -478,7 +478,7 @@ def _floor_plant(config: Config, rounds: int, out_path: str) -> None:
         ctx.term()
 
 
-def run_floor(config: Config, seconds: float, transport: str = "tcp", busy_poll: bool = False) -> dict[str, Any]:
+def run_floor(config: PlantConfig, seconds: float, transport: str = "tcp", busy_poll: bool = False) -> dict[str, Any]:
     """The wire's floor of publish -> command: a two-process echo over the run's sockets, s.
 
     One round: the child publishes one AO-sized message per telescope; this process, on
@@ -547,7 +547,7 @@ def run_floor(config: Config, seconds: float, transport: str = "tcp", busy_poll:
 
 
 def bench_config(n_telescopes: int, seconds: float, frame_rate_hz: float | None = None,
-                 clock_rate_hz: float | None = None, extra: dict[str, Any] | None = None) -> Config:
+                 clock_rate_hz: float | None = None, extra: dict[str, Any] | None = None) -> PlantConfig:
     """``vlti_gravity`` with its first ``n_telescopes`` UTs, long enough for ``seconds``.
 
     ``extra``: further dotted overrides (``{"controller.wind_fit_runner": "inline"}``).
@@ -557,7 +557,7 @@ def bench_config(n_telescopes: int, seconds: float, frame_rate_hz: float | None 
     ValueError
         If ``n_telescopes`` is not 2-4 (the woofer needs a baseline; the preset has four UTs).
     """
-    base = load_config("vlti_gravity")
+    base = load_plant_config("vlti_gravity")
     if not 2 <= n_telescopes <= len(base.array.telescopes):
         raise ValueError(f"n_telescopes must be 2..{len(base.array.telescopes)} (the woofer needs a "
                          f"baseline), got {n_telescopes}")
@@ -570,16 +570,16 @@ def bench_config(n_telescopes: int, seconds: float, frame_rate_hz: float | None 
     if clock_rate_hz is not None:
         overrides["simulation.clock_rate_hz"] = float(clock_rate_hz)
     overrides.update(extra or {})
-    return load_config("vlti_gravity", overrides=overrides)
+    return load_plant_config("vlti_gravity", overrides=overrides)
 
 
-def run_links(config: Config, seconds: float, *, transport: str = "tcp", source: str = "plant",
+def run_links(config: PlantConfig, seconds: float, *, transport: str = "tcp", source: str = "plant",
               record_s: float = 2.0, start_timeout_s: float = 120.0) -> dict[str, Any]:
     """One real-time run over the links; the measured figures as a JSON-ready dict.
 
     Parameters
     ----------
-    config : Config
+    config : PlantConfig
         The run (telescopes, rates); endpoints and keys are replaced by private ones.
     seconds : float
         Length of the run (simulated = wall clock), s.
@@ -681,7 +681,7 @@ def _quantiles_us(values_ns: np.ndarray) -> dict[str, float | int]:
     return {"n": int(v.size), "p50": float(q[0]), "p90": float(q[1]), "p99": float(q[2]), "max": float(v.max())}
 
 
-def _analyse(config: Config, seconds: float, side: dict, probe: ControllerProbe, rtc_counters: dict,
+def _analyse(config: PlantConfig, seconds: float, side: dict, probe: ControllerProbe, rtc_counters: dict,
              actuator_counters: dict, fits: dict, rss_t: np.ndarray, rss_ctrl: np.ndarray,
              rss_plant: np.ndarray) -> dict[str, Any]:
     publish = side["publish_ns"]

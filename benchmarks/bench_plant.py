@@ -25,7 +25,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from hil_sim.plant import HILPlant  # noqa: E402
-from prex_ctrl.config import load_config  # noqa: E402
+from hil_sim.config import load_plant_config  # noqa: E402
 
 CASES = {
     "vlti_gravity": ("vlti_gravity", {}),
@@ -38,7 +38,7 @@ CASES = {
 
 def run_case(name: str, seconds: float, repeats: int) -> dict:
     preset, overrides = CASES[name]
-    cfg = load_config(preset, overrides={**overrides, "simulation.duration_s": seconds + 0.5})
+    cfg = load_plant_config(preset, overrides={**overrides, "simulation.duration_s": seconds + 0.5})
     t0 = time.perf_counter()
     plant = HILPlant(cfg)
     startup = time.perf_counter() - t0

@@ -14,13 +14,13 @@ import numpy as np
 from scipy.signal import welch
 
 from hil_sim.plant import HILPlant
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 from hil_sim.theory import gtilt_variance_one_axis
 
 
 def ao_reduction(overrides: dict) -> tuple[float, float]:
     """(closed-loop open/residual slope rms ratio, least-squares fitting limit) over 2 s."""
-    plant = HILPlant(load_config(overrides={"simulation.duration_s": 2.0, **overrides}))
+    plant = HILPlant(load_plant_config(overrides={"simulation.duration_s": 2.0, **overrides}))
     wfs = plant.telescopes[0].wfs
     residual, open_loop = [], []
     for _ in range(plant.n_ticks):
@@ -36,7 +36,7 @@ def ao_reduction(overrides: dict) -> tuple[float, float]:
 
 
 def tip_tilt_and_piston_slope() -> tuple[float, float, float]:
-    cfg = load_config(overrides={"simulation.duration_s": 60.0})
+    cfg = load_plant_config(overrides={"simulation.duration_s": 60.0})
     plant = HILPlant(cfg)
     wfs, n_valid = plant.telescopes[0].wfs, plant.pupil.n_valid
     tilts = [

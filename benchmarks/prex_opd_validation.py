@@ -38,7 +38,7 @@ from hil_sim.plant import HILPlant
 from hil_sim.recording.recorder import record_run
 from hil_sim.ao.shack_hartmann import ShackHartmann
 from hil_sim.ao.telescope import wavefront_sensor_from_config
-from prex_ctrl.config import Config, load_config
+from hil_sim.config import PlantConfig, load_plant_config
 from prex_ctrl.estimation.piston import piston_increments
 from prex_ctrl.estimation.pol import pol_slopes_batch, tip_tilt
 from prex_ctrl.estimation.spectra import band_mean, band_rms, coherence, psd, turnover_frequency
@@ -46,7 +46,7 @@ from prex_ctrl.estimation.subapertures import fully_illuminated_mask
 from prex_ctrl.estimation.wind_fit import estimate_wind
 
 
-def build_plant(cfg: Config, subsamples: int | None = None) -> HILPlant:
+def build_plant(cfg: PlantConfig, subsamples: int | None = None) -> HILPlant:
     """A plant whose Shack-Hartmann follows ``cfg.wfs.model``; ``subsamples`` (diffractive
     only, not a config key) sets its image sampling, by wrapping the plant's sensor factory."""
     if subsamples is None:
@@ -84,7 +84,7 @@ def main() -> None:
         overrides["wfs.pixel_scale_arcsec"] = args.pixel_scale_arcsec
     if args.field_arcsec is not None:
         overrides["wfs.field_of_view_arcsec"] = args.field_arcsec
-    cfg = load_config(args.preset, overrides=overrides)
+    cfg = load_plant_config(args.preset, overrides=overrides)
     t0 = time.perf_counter()
     plant = build_plant(cfg, args.subsamples)
     t1 = time.perf_counter()

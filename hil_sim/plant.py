@@ -33,7 +33,7 @@ from hil_sim.ao.pupil import Pupil
 from hil_sim.ao.shack_hartmann import ARCSEC, centroid_noise_rms_rad
 from hil_sim.ao.telescope import AOFrame, AOTelescope, wavefront_sensor_from_config
 from hil_sim.interferometer.vibrations import InstrumentVibrations, VibrationLine
-from prex_ctrl.config import Config
+from hil_sim.config import PlantConfig
 
 # Margin of the phase screens beyond the pupils, m (interpolation and safety).
 _FOOTPRINT_MARGIN_M = 1.0
@@ -90,13 +90,13 @@ class HILPlant:
 
     Parameters
     ----------
-    config : Config
+    config : PlantConfig
         The run's configuration.
     seed : int, optional
         Overrides ``config.simulation.seed``.
     """
 
-    def __init__(self, config: Config, seed: int | None = None) -> None:
+    def __init__(self, config: PlantConfig, seed: int | None = None) -> None:
         self.config = config
         self.seed = config.simulation.seed if seed is None else seed
         sim = config.simulation

@@ -20,7 +20,7 @@ from hil_sim.ao.shack_hartmann import ShackHartmann
 
 if TYPE_CHECKING:
     from hil_sim.ao.shack_hartmann_diffractive import DiffractiveShackHartmann
-    from prex_ctrl.config import WavefrontSensorConfig
+    from hil_sim.config import WavefrontSensorConfig
 
 
 def wavefront_sensor_from_config(

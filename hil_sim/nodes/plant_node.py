@@ -55,7 +55,7 @@ from hil_sim.nodes.delay_line_node import ReceiptBatch
 from hil_sim.plant import HILPlant
 from hil_sim.recording.recorder import TelemetryRecorder
 from hil_sim.nodes.rtc_emulator import EmulatedRTC
-from prex_ctrl.config import Config
+from hil_sim.config import PlantConfig
 
 Pacing = Literal["lockstep", "realtime"]
 
@@ -261,12 +261,12 @@ class SetpointArrivals:
                 "frames without answer": [int(v) for v in np.sum(self.arrival_ns[:n] == 0, axis=0)]}
 
 
-def link_security(config: Config) -> LinkSecurity:
+def link_security(config: PlantConfig) -> LinkSecurity:
     """The transport security of ``config.links.security`` as the drivers take it."""
     return LinkSecurity(**dataclasses.asdict(config.links.security))
 
 
-def open_delay_line_node(config: Config, security: LinkSecurity, context=None):
+def open_delay_line_node(config: PlantConfig, security: LinkSecurity, context=None):
     """The emulated delay-line node for ``config.links.actuator`` (``"zmq"`` or ``"can"``).
 
     Its stroke and per-frame slew step are the delay line's (``delay_line`` section), the
@@ -294,7 +294,7 @@ class PlantNode:
 
     Parameters
     ----------
-    config : Config
+    config : PlantConfig
         The run (``links`` gives the endpoints, the actuator backend and the security).
     seed : int, optional
         Overrides ``config.simulation.seed``.
@@ -314,7 +314,7 @@ class PlantNode:
         (e.g. make it silent for a while).
     """
 
-    def __init__(self, config: Config, seed: int | None = None, *, pacing: Pacing = "lockstep",
+    def __init__(self, config: PlantConfig, seed: int | None = None, *, pacing: Pacing = "lockstep",
                  answer_timeout_s: float = 2.0, start_timeout_s: float | None = None, give_up_s: float = 30.0,
                  rtc_options: dict | None = None,
                  node_faults: Callable[[Any, float], None] | None = None) -> None:
@@ -522,7 +522,7 @@ class PlantNode:
         self.close()
 
 
-def plant_process_main(config: Config, seconds: float, result_path: str, seed: int | None = None,
+def plant_process_main(config: PlantConfig, seconds: float, result_path: str, seed: int | None = None,
                        record_dir: str | None = None, node_options: dict | None = None) -> None:
     """Entry point of the plant process (``multiprocessing`` spawn target): run and save.
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 
 #: How plant and controller meet (``--links``).
 LINKS = ("ipc", "tcp", "in-process")
@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     report: dict[str, list] = {}
     configs: dict[str, object] = {}
     for label, source in settings.items():
-        config = load_config(source, overrides={"simulation.duration_s": args.seconds})
+        config = load_plant_config(source, overrides={"simulation.duration_s": args.seconds})
         record_dir = None
         if args.report:
             record_dir = Path(args.report) / _slug(label) / "telemetry"

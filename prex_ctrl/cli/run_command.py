@@ -8,7 +8,7 @@ import signal
 import sys
 import time
 
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     from prex_ctrl.cli.wind_command import json_safe
 
     overrides = {} if args.mode is None else {"controller.mode": args.mode}
-    config = load_config(args.config, overrides=overrides)
+    config = load_plant_config(args.config, overrides=overrides)
     if args.seconds is not None and not args.seconds > 0:
         raise ValueError(f"--seconds {args.seconds}: must be positive")
     ctl = config.controller

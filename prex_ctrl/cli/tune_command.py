@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from prex_ctrl.cli.wind_command import json_safe
-from prex_ctrl.config import Config, load_config
+from hil_sim.config import PlantConfig, load_plant_config
 
 __all__ = ["OpenLoopSpectra", "format_designs", "register", "run", "tune_designs"]
 
@@ -99,7 +99,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.set_defaults(run=run)
 
 
-def _plant_spectra(config: Config, seconds: float, seed: int | None, progress) -> OpenLoopSpectra:
+def _plant_spectra(config: PlantConfig, seconds: float, seed: int | None, progress) -> OpenLoopSpectra:
     from prex_ctrl.hil.in_process import run_closed_loop
 
     return run_closed_loop(config, "open", seconds, seed=seed, progress=progress)
@@ -122,7 +122,7 @@ def _telemetry_spectra(files: list[str], progress) -> OpenLoopSpectra:
                            frame_true_opd_m=ft, prex_opd_m=result.prex_opd_m[:, cols], settle_s=result.start_s)
 
 
-def tune_designs(config: Config, spectra, noise_rms_m: float) -> dict:
+def tune_designs(config: PlantConfig, spectra, noise_rms_m: float) -> dict:
     """Both designs on the same spectra: ``{"woofer": TuningResult, "prex+woofer": TuningResult}``."""
     from prex_ctrl.hil.in_process import tune_from_open_loop
 
@@ -162,7 +162,7 @@ def format_designs(designs: dict, baselines: list[str], source: str) -> str:
     return "\n".join(lines)
 
 
-def write_figures(designs: dict, spectra, config: Config, noise_rms_m: float, directory: str | Path) -> list[Path]:
+def write_figures(designs: dict, spectra, config: PlantConfig, noise_rms_m: float, directory: str | Path) -> list[Path]:
     """Bode and rejection plots of both designs (``bode_<mode>.png``, ``rejection_<mode>.png``);
     the rejection plot with the woofer's input (the baselines' mean OPD PSD; with P-REx the OPD
     less the high-passed P-REx OPD, :func:`prex_ctrl.design.tuning.woofer_input_psd` with the
@@ -196,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.seconds) and args.seconds >= 5.0):
         raise ValueError(f"--seconds {args.seconds}: at least 5 s (the wind needs 2 s, the fade-in 0.5 s)")
     overrides = {} if args.telemetry else {"simulation.duration_s": args.seconds}
-    config = load_config(args.config, overrides=overrides)
+    config = load_plant_config(args.config, overrides=overrides)
 
     def progress(done: float, unit: str = "s of sky") -> None:
         print(f"\rprex tune: open loop {done:5.1f} {unit}", end="", file=sys.stderr, flush=True)

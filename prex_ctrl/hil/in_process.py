@@ -33,7 +33,8 @@ from scipy import signal
 
 from hil_sim.plant import HILPlant, PlantStep
 from hil_sim.recording.recorder import TelemetryRecorder
-from prex_ctrl.config import Config, ControllerConfig
+from prex_ctrl.config import ControllerConfig
+from hil_sim.config import PlantConfig
 from prex_ctrl.design.tuning import TuningResult, tune, woofer_loop
 from prex_ctrl.estimation.pipeline import PrexPipeline
 from prex_ctrl.estimation.spectra import band_mean, coherence
@@ -164,7 +165,7 @@ class ClosedLoopResult:
         return np.array(out)
 
 
-def chain_latency_s(config: Config) -> float:
+def chain_latency_s(config: PlantConfig) -> float:
     """Latency of the woofer loop, s: FT latency + delay-line latency + one AO frame.
 
     The correction computed at an FT measurement leaves with the next AO frame's setpoints
@@ -198,7 +199,7 @@ def make_pipeline(plant: HILPlant, **options) -> PrexPipeline:
                         cfg.ao.loop_delay_frames, cfg.ao.frame_rate_hz, plant.pupil.pitch_m, **options)
 
 
-def make_controller(config: Config, mode: str, woofer_gain: float, crossover_hz: float,
+def make_controller(config: PlantConfig, mode: str, woofer_gain: float, crossover_hz: float,
                     **options) -> TwoStageController:
     """The two-stage controller for the delay lines (stroke and slew: ``config.actuator_limits``)."""
     return TwoStageController(
@@ -233,7 +234,7 @@ def _opd_psd(x: np.ndarray, rate: float, nperseg: int | None = None) -> tuple[np
     return f, p.real
 
 
-def tune_from_open_loop(config: Config, open_result: ClosedLoopResult, prex: bool,
+def tune_from_open_loop(config: PlantConfig, open_result: ClosedLoopResult, prex: bool,
                         noise_rms_m: float) -> TuningResult:
     """Tune the woofer (and with ``prex`` the crossover) on an open-loop run's spectra.
 
@@ -260,7 +261,7 @@ def tune_from_open_loop(config: Config, open_result: ClosedLoopResult, prex: boo
 
 
 
-def resolve_settings(config: Config, mode: str, woofer_gain: float | None, crossover_hz: float | None,
+def resolve_settings(config: PlantConfig, mode: str, woofer_gain: float | None, crossover_hz: float | None,
                      open_result: ClosedLoopResult | None, seed: int | None
                      ) -> tuple[float, float, TuningResult | None]:
     """Woofer gain, crossover (Hz) and the tuning behind them, for one closed-loop run.
@@ -297,7 +298,7 @@ def residual_statistics(tick_time_s: np.ndarray, residual_opd_m: np.ndarray, set
 
 
 def run_closed_loop(
-    config: Config,
+    config: PlantConfig,
     mode: Literal["open", "woofer", "prex+woofer"],
     seconds: float | None = None,
     woofer_gain: float | None = None,
@@ -316,7 +317,7 @@ def run_closed_loop(
 
     Parameters
     ----------
-    config : Config
+    config : PlantConfig
         Plant and controller configuration (``simulation.seed`` fixes the run).
     mode : {"open", "woofer", "prex+woofer"}
         Controller mode for the whole run.
@@ -452,7 +453,7 @@ def _incidence(plant: HILPlant) -> np.ndarray:
     return np.stack([plant.geometry.opd_m(eye[:, j]) for j in range(n)], axis=1)
 
 
-def ft_noise_rms_m(config: Config, seed: int | None) -> float:
+def ft_noise_rms_m(config: PlantConfig, seed: int | None) -> float:
     """FT noise per measurement, m rms, as the plant's fringe tracker is configured."""
     ft = config.fringe_tracker
     noise = getattr(ft, "noise_rms_m", None)
@@ -462,7 +463,7 @@ def ft_noise_rms_m(config: Config, seed: int | None) -> float:
     return photon_noise_opd_m(ft.photons_per_exposure, ft.visibility, ft.wavelength_m)
 
 
-def compare_modes(config: Config, seconds: float | None = None, *, seed: int | None = None,
+def compare_modes(config: PlantConfig, seconds: float | None = None, *, seed: int | None = None,
                   progress: Callable[[str, float], None] | None = None,
                   open_step_observer: Callable[[PlantStep], None] | None = None,
                   runner: Callable[..., ClosedLoopResult] | None = None,

@@ -32,7 +32,7 @@ from prex_ctrl.hil.in_process import (
     resolve_settings,
 )
 from prex_ctrl.runtime.node import ControllerNode
-from prex_ctrl.config import Config
+from hil_sim.config import PlantConfig
 from prex_ctrl.design.tuning import woofer_loop
 
 Transport = Literal["ipc", "tcp"]
@@ -52,8 +52,8 @@ def _free_udp_port() -> int:
         return int(s.getsockname()[1])
 
 
-def private_links(config: Config, directory: Path, transport: Transport = "ipc",
-                  actuator: str = "zmq") -> Config:
+def private_links(config: PlantConfig, directory: Path, transport: Transport = "ipc",
+                  actuator: str = "zmq") -> PlantConfig:
     """``config`` with endpoints of its own under ``directory`` (ipc) or on free loopback ports (tcp).
 
     TCP endpoints get CURVE keys made for the run (server, client; the client authorised);
@@ -91,7 +91,7 @@ def private_links(config: Config, directory: Path, transport: Transport = "ipc",
 
 
 def run_over_links(
-    config: Config,
+    config: PlantConfig,
     mode: Literal["open", "woofer", "prex+woofer"],
     seconds: float | None = None,
     woofer_gain: float | None = None,
@@ -222,7 +222,7 @@ def run_over_links(
     )
 
 
-def _connect(config: Config, mode: str, woofer_gain: float, crossover_hz: float, pipeline_options,
+def _connect(config: PlantConfig, mode: str, woofer_gain: float, crossover_hz: float, pipeline_options,
              controller_options, plant: multiprocessing.Process, timeout_s: float) -> ControllerNode:
     """The controller node, once the plant process serves its static data and delay lines."""
     from drivers.rtc_client import RTCLinkError

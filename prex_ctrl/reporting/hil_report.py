@@ -39,7 +39,7 @@ from prex_ctrl.reporting.loop_plots import plot_bode, plot_rejection
 if TYPE_CHECKING:  # the report only reads these
     from hil_sim.recording.recorder import TelemetryRecorder
     from prex_ctrl.hil.in_process import ClosedLoopResult
-    from prex_ctrl.config import Config
+    from hil_sim.config import PlantConfig
 
 __all__ = ["write_hil_report", "setting_summary"]
 
@@ -194,7 +194,7 @@ def setting_summary(results: Sequence[ClosedLoopResult], telescopes: Sequence[st
     return _json_ready(out)
 
 
-def _telescope_names(results: Sequence[ClosedLoopResult], config: Config | None) -> list[str]:
+def _telescope_names(results: Sequence[ClosedLoopResult], config: PlantConfig | None) -> list[str]:
     if config is not None:
         return [t.name for t in config.array.telescopes]
     history = _by_mode(results)["open"].wind_fits
@@ -207,7 +207,7 @@ def write_hil_report(
     summaries: Mapping[str, Sequence[ClosedLoopResult]],
     *,
     telemetry: Mapping[str, TelemetryRecorder] | None = None,
-    configs: Mapping[str, Config] | None = None,
+    configs: Mapping[str, PlantConfig] | None = None,
 ) -> Path:
     """Write the report of a ``prex hil`` run (module docstring).
 
@@ -223,7 +223,7 @@ def write_hil_report(
         open_step_observer=recorder.add)``): its telemetry goes to ``<setting>/telemetry/``.
         Telemetry already written there (by the plant process of a run over the links) is
         listed in the summary as well.
-    configs : mapping of str to Config, optional
+    configs : mapping of str to PlantConfig, optional
         Per setting, the run's configuration (telescope names and the true wind) when no
         recorder is given.
 

@@ -8,7 +8,7 @@ import pytest
 
 from hil_sim.plant import HILPlant
 from hil_sim.recording.recorder import record_run
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 
 
 def prex(*args):
@@ -20,7 +20,7 @@ def prex(*args):
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
     folder = tmp_path_factory.mktemp("run")
-    plant = HILPlant(load_config(overrides={"simulation.duration_s": 2.5}))
+    plant = HILPlant(load_plant_config(overrides={"simulation.duration_s": 2.5}))
     record_run(plant).write(folder)
     return folder
 

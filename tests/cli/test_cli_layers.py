@@ -9,7 +9,7 @@ import pytest
 from hil_sim.plant import HILPlant
 from hil_sim.recording.recorder import record_run
 from prex_ctrl.estimation.site_wind import site_comparison
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_configconfig
 from prex_ctrl.estimation.wind_fit import WindEstimate
 
 ONE_UT = [{"name": "U1", "x_m": -9.925, "y_m": -20.335}]
@@ -27,7 +27,7 @@ def prex(*args):
 def recordings(tmp_path_factory):
     folder = tmp_path_factory.mktemp("layers")
     for preset in ("vlti_gravity", "three_layer"):
-        config = load_config(preset, overrides={"simulation.duration_s": 4.0, "array.telescopes": ONE_UT})
+        config = load_plant_config(preset, overrides={"simulation.duration_s": 4.0, "array.telescopes": ONE_UT})
         record_run(HILPlant(config)).write(folder, formats=("npz",))
     return folder
 
@@ -38,7 +38,7 @@ def ciao_folder(tmp_path_factory):
     pytest.importorskip("aotpy")
     from hil_sim.recording.eso_writer import write_ciao_recording
 
-    config = load_config("vlti_gravity", overrides={"simulation.duration_s": 2.5, "simulation.seed": 6,
+    config = load_plant_config("vlti_gravity", overrides={"simulation.duration_s": 2.5, "simulation.seed": 6,
                                                     "array.telescopes": ONE_UT})
     record = record_run(HILPlant(config)).records()[0]
     return write_ciao_recording(record, tmp_path_factory.mktemp("eso") / "CIAO_2018-06-27T03-00",
@@ -160,9 +160,9 @@ def test_layers_write_their_estimates_back_as_aot(tmp_path):
     from drivers.files.aot import read_atmospheric_estimate
     from hil_sim.plant import HILPlant
     from hil_sim.recording.recorder import record_run
-    from prex_ctrl.config import load_config
+    from hil_sim.config import load_plant_config
 
-    plant = HILPlant(load_config(overrides={"simulation.duration_s": 3.0,
+    plant = HILPlant(load_plant_config(overrides={"simulation.duration_s": 3.0,
                                             "array.telescopes": [{"name": "U1", "x_m": 0.0, "y_m": 0.0}]}))
     paths = record_run(plant).write(tmp_path, formats=("npz",))
     result = prex("layers", str(paths[0]), "--json", "--write-aot", str(tmp_path / "aot"))

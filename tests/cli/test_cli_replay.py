@@ -11,7 +11,7 @@ from drivers.files.npz import write_npz
 from drivers.files.reader import read_telemetry
 from hil_sim.plant import HILPlant
 from hil_sim.recording.recorder import record_run
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 
 TWO_UTS = [{"name": "U1", "x_m": -9.925, "y_m": -20.335}, {"name": "U2", "x_m": 14.887, "y_m": 30.502}]
 
@@ -24,7 +24,7 @@ def prex(*args):
 @pytest.fixture(scope="module")
 def run_files(tmp_path_factory):
     folder = tmp_path_factory.mktemp("replay")
-    config = load_config(None, overrides={"simulation.duration_s": 6.0, "array.telescopes": TWO_UTS})
+    config = load_plant_config(None, overrides={"simulation.duration_s": 6.0, "array.telescopes": TWO_UTS})
     record_run(HILPlant(config)).write(folder, formats=("npz",))
     return [str(folder / "vlti_gravity_U1.npz"), str(folder / "vlti_gravity_U2.npz")]
 

@@ -15,7 +15,7 @@ import pytest
 import zmq
 
 from hil_sim.nodes.plant_node import PlantRun, plant_process_main
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 
 SECONDS = 6.0
 
@@ -41,7 +41,7 @@ def write_site_config(tmp_path, **links):
 
 def test_prex_run_closes_the_loop_on_the_configured_links_and_publishes_its_status(tmp_path):
     site = write_site_config(tmp_path)
-    config = load_config(site)
+    config = load_plant_config(site)
     result = tmp_path / "plant.npz"
     plant = multiprocessing.get_context("spawn").Process(
         target=plant_process_main, args=(config, SECONDS, str(result), None, None, {}), daemon=True)

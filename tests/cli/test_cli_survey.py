@@ -25,7 +25,7 @@ from drivers.files.npz import write_npz  # noqa: E402
 from hil_sim.recording.eso_writer import write_ciao_recording  # noqa: E402
 from hil_sim.plant import HILPlant  # noqa: E402
 from hil_sim.recording.recorder import record_run  # noqa: E402
-from prex_ctrl.config import load_config  # noqa: E402
+from hil_sim.config import load_plant_config  # noqa: E402
 
 ONE_UT = [{"name": "U1", "x_m": 0.0, "y_m": 0.0}]
 SINGLE = {"single_8ms.npz": (8.0, 30.0), "single_12ms_aot.fits": (12.0, 150.0),
@@ -39,7 +39,7 @@ def ground(speed: float, direction: float) -> list[dict]:
 
 
 def record(preset: str, seconds: float, seed: int, **overrides):
-    cfg = load_config(preset, overrides={"simulation.duration_s": seconds, "simulation.seed": seed,
+    cfg = load_plant_config(preset, overrides={"simulation.duration_s": seconds, "simulation.seed": seed,
                                          "array.telescopes": ONE_UT, **overrides})
     return record_run(HILPlant(cfg)).records()[0]
 

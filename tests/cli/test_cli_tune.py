@@ -8,7 +8,7 @@ import pytest
 
 from hil_sim.plant import HILPlant
 from hil_sim.recording.recorder import record_run
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 
 TWO_UTS_TOML = """\
 [array]
@@ -47,7 +47,7 @@ def test_plant_design_json_and_figures(two_uts, tmp_path):
 
 
 def test_telemetry_design_table(tmp_path):
-    config = load_config(None, overrides={"simulation.duration_s": 5.0, "array.telescopes": TWO_UTS})
+    config = load_plant_config(None, overrides={"simulation.duration_s": 5.0, "array.telescopes": TWO_UTS})
     files = [str(p) for p in record_run(HILPlant(config)).write(tmp_path, formats=("npz",))]
     result = prex("tune", "--telemetry", *files)
     assert result.returncode == 0, result.stderr

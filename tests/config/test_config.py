@@ -5,7 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from prex_ctrl.config import ConfigError, load_config, preset_names
+from prex_ctrl.config import ConfigError, preset_names
+from hil_sim.config import load_plant_config
 
 
 def write(tmp_path: Path, text: str) -> Path:
@@ -16,7 +17,7 @@ def write(tmp_path: Path, text: str) -> Path:
 
 def test_presets_load_and_match_the_paper():
     assert {"vlti_gravity", "gravity_plus", "three_layer"} <= set(preset_names())
-    cfg = load_config()
+    cfg = load_plant_config()
     assert cfg.name == "vlti_gravity"
     assert cfg.wfs.subapertures == 9 and cfg.ao.frame_rate_hz == 500.0
     assert cfg.dm.actuators == 60 and cfg.dm.tip_tilt_mirror
@@ -24,16 +25,16 @@ def test_presets_load_and_match_the_paper():
     assert [t.name for t in cfg.array.telescopes] == ["U1", "U2", "U3", "U4"]
     layer = cfg.atmosphere.layers[0]
     assert (cfg.atmosphere.r0_m, layer.wind_speed_m_s, layer.wind_direction_deg) == (0.1, 10.0, 45.0)
-    plus = load_config("gravity_plus")
+    plus = load_plant_config("gravity_plus")
     assert plus.wfs.subapertures == 40 and plus.ao.frame_rate_hz == 1000.0
-    three = load_config("three_layer")
+    three = load_plant_config("three_layer")
     assert [l.altitude_m for l in three.atmosphere.layers] == [0.0, 5000.0, 10000.0]
     assert [l.cn2_fraction for l in three.atmosphere.layers] == [0.4, 0.3, 0.3]
 
 
 def test_user_file_overlays_the_default_and_overrides_come_last(tmp_path):
     path = write(tmp_path, "[simulation]\nseed = 7\n")
-    cfg = load_config(path, overrides={"simulation.duration_s": 2.0})
+    cfg = load_plant_config(path, overrides={"simulation.duration_s": 2.0})
     assert cfg.simulation.seed == 7 and cfg.simulation.duration_s == 2.0
     assert cfg.wfs.subapertures == 9  # from the packaged default
 
@@ -67,14 +68,14 @@ def test_user_file_overlays_the_default_and_overrides_come_last(tmp_path):
 )
 def test_bad_values_name_the_key(tmp_path, text, message):
     with pytest.raises(ConfigError, match=None) as info:
-        load_config(write(tmp_path, text))
+        load_plant_config(write(tmp_path, text))
     assert message in str(info.value)
     assert "user.toml" in str(info.value) or "nonexistent" in str(info.value)
 
 
 def test_missing_file_is_named(tmp_path):
     with pytest.raises(ConfigError, match="configuration file not found"):
-        load_config(tmp_path / "absent.toml")
+        load_plant_config(tmp_path / "absent.toml")
 
 
 @pytest.mark.parametrize("overrides, message", [
@@ -88,24 +89,24 @@ def test_missing_file_is_named(tmp_path):
 ])
 def test_links_errors_name_the_key(overrides, message):
     with pytest.raises(ConfigError, match=re.escape(message)):
-        load_config(None, overrides=overrides)
+        load_plant_config(None, overrides=overrides)
 
 
 def test_links_defaults_and_delay_line_indices():
-    config = load_config(None)
+    config = load_plant_config(None)
     assert config.links.actuator == "zmq" and config.links.can.interface == "virtual"
     assert config.delay_line_indices == [0, 1, 2, 3]
-    mapped = load_config(None, overrides={"links.delay_lines": [3, 2, 1, 0]})
+    mapped = load_plant_config(None, overrides={"links.delay_lines": [3, 2, 1, 0]})
     assert mapped.delay_line_indices == [3, 2, 1, 0]
 
 
 def test_controller_section_defaults_and_errors():
-    config = load_config(None)
+    config = load_plant_config(None)
     assert config.controller.mode == "prex+woofer" and config.controller.wind_window_s == 2.0
     with pytest.raises(ConfigError, match=re.escape("controller.mode: expected one of open, woofer, prex+woofer")):
-        load_config(None, overrides={"controller.mode": "tweeter"})
+        load_plant_config(None, overrides={"controller.mode": "tweeter"})
     with pytest.raises(ConfigError, match=re.escape("controller.woofer_gain")):
-        load_config(None, overrides={"controller.woofer_gain": 0.0})
+        load_plant_config(None, overrides={"controller.woofer_gain": 0.0})
 
 
 def test_a_relative_base_is_found_next_to_the_file_that_names_it(tmp_path, monkeypatch):
@@ -114,14 +115,14 @@ def test_a_relative_base_is_found_next_to_the_file_that_names_it(tmp_path, monke
     (site / "site.toml").write_text("[atmosphere]\nr0_m = 0.15\n")
     (site / "night.toml").write_text('base = "site.toml"\n[simulation]\nseed = 7\n')
     monkeypatch.chdir(tmp_path)  # not the files' folder
-    config = load_config(site / "night.toml")
+    config = load_plant_config(site / "night.toml")
     assert config.atmosphere.r0_m == 0.15 and config.simulation.seed == 7
 
 
 @pytest.mark.parametrize("preset", preset_names())
 def test_controller_limits_agree_with_the_plant_delay_line(preset):
     """The controller's limits are its own keys; in the presets they match the plant's delay line."""
-    config = load_config(preset)
+    config = load_plant_config(preset)
     line = config.delay_line
     assert config.actuator_limits.stroke_m == pytest.approx(line.carriage_stroke_m + line.piezo_stroke_m)
     assert config.actuator_limits.slew_rate_m_s == pytest.approx(line.slew_rate_m_s)

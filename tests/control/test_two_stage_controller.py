@@ -587,9 +587,9 @@ def test_controller_rejects_bad_arguments():
 def closed_loop_rms(mode: str) -> np.ndarray:
     """Residual OPD rms per baseline over 1-3 s; the TRUE pistons stand in for a perfect P-REx."""
     from hil_sim.plant import HILPlant
-    from prex_ctrl.config import load_config
+    from hil_sim.config import load_plant_config
 
-    plant = HILPlant(load_config("fringe_tracker_faint", overrides={"simulation.duration_s": 3.0}))
+    plant = HILPlant(load_plant_config("fringe_tracker_faint", overrides={"simulation.duration_s": 3.0}))
     cfg = plant.config
     c = TwoStageController(
         n_telescopes=len(plant.names), ao_rate_hz=cfg.ao.frame_rate_hz, ft_rate_hz=cfg.fringe_tracker.rate_hz,

@@ -39,15 +39,17 @@ from pathlib import Path
 
 import pytest
 
+from hil_sim import config as plant_config_module
 from prex_ctrl import config as config_module
-from prex_ctrl.config import ConfigError, load_config
+from prex_ctrl.config import ConfigError
+from hil_sim.config import load_plant_config
 
 GUIDE = Path(__file__).resolve().parents[2] / "docs" / "user_guide.md"
 #: One example may take this long, s (the longest, a short `prex hil`, takes ~12 s).
 EXAMPLE_TIMEOUT_S = 120
 #: Keys whose value is one of a fixed set of strings, and where the code keeps that set.
 CHOICES = {
-    "wfs.model": config_module.WFS_MODELS,
+    "wfs.model": plant_config_module.WFS_MODELS,
     "dm.layout": ("fried", "rings"),  # checked in DeformableMirrorConfig.check
     "controller.mode": config_module.CONTROLLER_MODES,
     "controller.wind_fit_runner": config_module.WIND_FIT_RUNNERS,
@@ -140,10 +142,10 @@ def _rows_of(cls: type, prefix: str, defaults) -> list[tuple[str, ...]]:
 def config_table_rows() -> list[tuple[str, ...]]:
     """(key, type, unit, default, allowed) of every configuration key, in schema order.
 
-    Defaults are those of the packaged default preset (``load_config()``); a key inside an
+    Defaults are those of the packaged default preset (``load_plant_config()``); a key inside an
     array of tables shows its dataclass default, or ``required``.
     """
-    return _rows_of(config_module.Config, "", load_config())
+    return _rows_of(plant_config_module.PlantConfig, "", load_plant_config())
 
 
 def _table_between(text: str, marker: str) -> list[list[str]]:
@@ -198,7 +200,7 @@ def test_config_reference_matches_the_schema():
 def test_documented_choices_are_those_the_config_checks(key):
     """A value outside the documented set is refused with a message that lists the set."""
     with pytest.raises(ConfigError) as caught:
-        load_config(overrides={key: "no-such-choice"})
+        load_plant_config(overrides={key: "no-such-choice"})
     message = str(caught.value)
     assert key in message and all(choice in message for choice in CHOICES[key]), message
 
@@ -359,9 +361,9 @@ def test_config_files_in_the_guide_load(workspace, name, monkeypatch):
     meant_to_fail = any(e.exit_code != 0 and name in " ".join(e.commands) for e in EXAMPLES)
     if meant_to_fail:
         with pytest.raises(ConfigError, match=re.escape(name)):
-            load_config(name)
+            load_plant_config(name)
     else:
-        assert load_config(name).name == Path(name).stem
+        assert load_plant_config(name).name == Path(name).stem
 
 
 def test_toml_snippets_in_the_guide_are_valid_tables(workspace, monkeypatch):
@@ -374,13 +376,13 @@ def test_toml_snippets_in_the_guide_are_valid_tables(workspace, monkeypatch):
     for block in blocks:
         table = tomllib.loads(block)
         try:
-            load_config(table.pop("base", None), overrides=dict(_flatten(table)))
+            load_plant_config(table.pop("base", None), overrides=dict(_flatten(table)))
         except ConfigError as exc:
             raise AssertionError(f"{GUIDE.name}: this toml block does not validate:\n{block}\n{exc}") from None
 
 
 def _flatten(table: dict, prefix: str = ""):
-    """Dotted overrides of a TOML table (arrays of tables stay whole, as load_config merges them)."""
+    """Dotted overrides of a TOML table (arrays of tables stay whole, as load_plant_config merges them)."""
     for key, value in table.items():
         if isinstance(value, dict):
             yield from _flatten(value, f"{prefix}{key}.")

@@ -47,7 +47,7 @@ from hil_sim.recording.eso_writer import (
 from hil_sim.plant import HILPlant
 from hil_sim.recording.recorder import record_run
 from prex_ctrl.cli.wind_command import pol_slopes_of
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 from prex_ctrl.estimation.subapertures import fully_illuminated_mask
 from prex_ctrl.estimation.wind_fit import estimate_wind
 
@@ -58,7 +58,7 @@ ARCSEC = np.pi / 648000.0
 @pytest.fixture(scope="module")
 def plant_record():
     """2.5 s of one UT under the paper's figure-1 layer (10 m/s towards 45 deg)."""
-    cfg = load_config("vlti_gravity", overrides={
+    cfg = load_plant_config("vlti_gravity", overrides={
         "simulation.duration_s": 2.5, "simulation.seed": 11,
         "array.telescopes": [{"name": "U3", "x_m": 0.0, "y_m": 0.0}]})
     plant = HILPlant(cfg)
@@ -268,7 +268,7 @@ def replace_file(path, hdus):
 @pytest.fixture(scope="module")
 def naomi_plant():
     """2 s of one AT under the figure-1 layer (10 m/s towards 45 deg)."""
-    cfg = load_config("vlti_gravity", overrides={
+    cfg = load_plant_config("vlti_gravity", overrides={
         "simulation.duration_s": 2.0, "simulation.seed": 5, **NAOMI_PLANT})
     plant = HILPlant(cfg)
     return record_run(plant).records()[0], plant
@@ -406,7 +406,7 @@ GPAO_PLANT = {
 @pytest.fixture(scope="module")
 def gpao_plant():
     """0.4 s of one UT with the 40 x 40 sensor under the figure-1 layer."""
-    cfg = load_config("gravity_plus", overrides={
+    cfg = load_plant_config("gravity_plus", overrides={
         "simulation.duration_s": 0.4, "simulation.seed": 3, **GPAO_PLANT})
     plant = HILPlant(cfg)
     return record_run(plant).records()[0], plant

@@ -262,7 +262,7 @@ from hil_sim.nodes.delay_line_node_can import CanDelayLineNode  # noqa: E402
 from hil_sim.nodes.delay_line_node_zmq import ZmqDelayLineNode  # noqa: E402
 from hil_sim.plant import HILPlant  # noqa: E402
 from hil_sim.nodes.rtc_emulator import EmulatedRTC  # noqa: E402
-from prex_ctrl.config import load_config  # noqa: E402
+from hil_sim.config import load_plant_config  # noqa: E402
 
 LOOPBACK = "tcp://127.0.0.1:*"
 DBC = Path(__file__).resolve().parents[2] / "config" / "prex_actuator.dbc"  # named by the doc
@@ -272,7 +272,7 @@ PLAIN = LinkSecurity(curve=False, allow_plain=True)
 
 @pytest.fixture(scope="module")
 def plant():
-    config = load_config(None, overrides={
+    config = load_plant_config(None, overrides={
         "simulation.duration_s": 0.1,
         "array.telescopes": [{"name": "U1", "x_m": 0.0, "y_m": 0.0},
                              {"name": "U2", "x_m": 47.0, "y_m": 10.0},

@@ -26,7 +26,7 @@ from hil_sim.faults.messages import MessageFaults
 from hil_sim.plant import HILPlant
 from hil_sim.nodes import rtc_emulator
 from hil_sim.nodes.rtc_emulator import EmulatedRTC
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 
 PLAIN = LinkSecurity.plain_local()
 NAMES = ("A", "B")
@@ -93,7 +93,7 @@ def link():
 
 @pytest.fixture(scope="module")
 def plant():
-    config = load_config(None, overrides={
+    config = load_plant_config(None, overrides={
         "simulation.duration_s": 0.6,
         "array.telescopes": [{"name": "U1", "x_m": 0.0, "y_m": 0.0}, {"name": "U2", "x_m": 47.0, "y_m": 10.0}],
     })

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from hil_sim.plant import HILPlant
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 from prex_ctrl.estimation.covariance.maps import covariance_maps
 from prex_ctrl.estimation.layers.detection import (
     CLASS_MULTIPLE,
@@ -61,7 +61,7 @@ FAINT = {"wfs.photons_per_subaperture": 8.0}  # the paper's 8 photons per 2 ms f
 
 def make_plant(preset: str, seconds: float, seed: int, **overrides) -> HILPlant:
     over = {"simulation.duration_s": seconds, "simulation.seed": seed, **overrides}
-    return HILPlant(load_config(preset, overrides=over))
+    return HILPlant(load_plant_config(preset, overrides=over))
 
 
 def custom_layers(layers) -> dict:

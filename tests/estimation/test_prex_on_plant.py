@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from hil_sim.plant import HILPlant
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 from prex_ctrl.estimation.piston import piston_increments
 from prex_ctrl.estimation.pol import pol_slopes_batch, tip_tilt
 from prex_ctrl.estimation.spectra import band_mean, psd
@@ -22,7 +22,7 @@ FRAME_RATE = 500.0
 
 def single_layer(speed, direction, seconds, seed=0, **extra):
     layer = {"altitude_m": 0.0, "cn2_fraction": 1.0, "wind_speed_m_s": speed, "wind_direction_deg": direction}
-    return load_config(overrides={
+    return load_plant_config(overrides={
         "simulation.duration_s": seconds, "simulation.seed": seed, "atmosphere.layers": [layer], **extra,
     })
 

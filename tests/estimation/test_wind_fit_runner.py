@@ -19,7 +19,8 @@ import pytest
 
 from hil_sim.plant import HILPlant
 from prex_ctrl.hil.in_process import make_pipeline, pipeline_settings
-from prex_ctrl.config import ConfigError, load_config
+from prex_ctrl.config import ConfigError
+from hil_sim.config import load_plant_config
 from prex_ctrl.estimation.wind_fit_runner import InlineFitRunner, ProcessFitRunner, WindFitTask, make_fit_runner
 
 WINDOW_S, EVERY_S, DELAY_S = 1.0, 0.5, 0.1
@@ -29,8 +30,8 @@ N_FRAMES = 1120  # fits submitted at frames 499, 749, 999; applied 50 frames lat
 @pytest.fixture(scope="module")
 def telemetry():
     """(config, plant, residual slopes (F, 2 tel, 2, N, N), commands (F, 2 tel, A)) of 2 UTs, open loop."""
-    base = load_config("vlti_gravity")
-    config = load_config("vlti_gravity", overrides={
+    base = load_plant_config("vlti_gravity")
+    config = load_plant_config("vlti_gravity", overrides={
         "simulation.duration_s": 3.0, "simulation.seed": 7,
         "array.telescopes": [dataclasses.asdict(t) for t in base.array.telescopes[:2]]})
     plant = HILPlant(config)
@@ -185,7 +186,7 @@ def test_bad_settings_are_refused(telemetry):
         make_fit_runner("process", WindFitTask(1, 8, 9, np.ones((2, 2), bool), np.ones((2, 2), bool),
                                                100.0, 1.0), timeout_s=0.0)
     with pytest.raises(ConfigError, match="wind_fit_delay_s"):
-        load_config("vlti_gravity", overrides={"controller.wind_fit_delay_s": 1.0})
+        load_plant_config("vlti_gravity", overrides={"controller.wind_fit_delay_s": 1.0})
     with pytest.raises(ConfigError, match="wind_fit_runner"):
-        load_config("vlti_gravity", overrides={"controller.wind_fit_runner": "thread"})
-    assert pipeline_settings(load_config("vlti_gravity").controller)["fit_delay_s"] == 0.1
+        load_plant_config("vlti_gravity", overrides={"controller.wind_fit_runner": "thread"})
+    assert pipeline_settings(load_plant_config("vlti_gravity").controller)["fit_delay_s"] == 0.1

@@ -15,7 +15,7 @@ from prex_ctrl.hil.in_process import (
     format_table,
     run_closed_loop,
 )
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 from prex_ctrl.estimation.pipeline import PrexPipeline
 
 SECONDS = 10.0
@@ -23,13 +23,13 @@ SECONDS = 10.0
 
 @pytest.fixture(scope="module")
 def faint():
-    cfg = load_config("fringe_tracker_faint", overrides={"simulation.duration_s": SECONDS})
+    cfg = load_plant_config("fringe_tracker_faint", overrides={"simulation.duration_s": SECONDS})
     return cfg, compare_modes(cfg, SECONDS)
 
 
 @pytest.fixture(scope="module")
 def three_layer():
-    cfg = load_config("three_layer", overrides={"simulation.duration_s": SECONDS})
+    cfg = load_plant_config("three_layer", overrides={"simulation.duration_s": SECONDS})
     open_r = run_closed_loop(cfg, "open", SECONDS)
     woofer = run_closed_loop(cfg, "woofer", SECONDS, open_result=open_r)
     # The same woofer: what P-REx (and its gate) change, nothing else.
@@ -73,7 +73,7 @@ def test_setpoints_stay_within_stroke_and_slew(case, request):
 def faint_long():
     # 16.5 s of statistics: the spectra the tuner works from are too scattered on 6.5 s
     # for a per-baseline comparison (P-REx + FT came out 6-33 % high there).
-    cfg = load_config("fringe_tracker_faint", overrides={"simulation.duration_s": 20.0})
+    cfg = load_plant_config("fringe_tracker_faint", overrides={"simulation.duration_s": 20.0})
     return compare_modes(cfg, 20.0)
 
 

@@ -16,7 +16,7 @@ from hil_sim.faults.messages import MessageFaults
 from hil_sim.faults.node import SilentBetween
 from prex_ctrl.hil.in_process import run_closed_loop
 from prex_ctrl.hil.over_links import run_over_links
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 
 SECONDS = 5.0
 GAIN = 0.2
@@ -25,7 +25,7 @@ TWO_UTS = [{"name": "U1", "x_m": -9.925, "y_m": -20.335}, {"name": "U2", "x_m": 
 
 @pytest.fixture(scope="module")
 def config():
-    return load_config(None, overrides={"simulation.duration_s": SECONDS, "array.telescopes": TWO_UTS})
+    return load_plant_config(None, overrides={"simulation.duration_s": SECONDS, "array.telescopes": TWO_UTS})
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +49,7 @@ def _ledger_exact(counters: dict, names=("U1", "U2")) -> None:
 def test_lockstep_run_over_the_links_is_the_in_process_run(config, in_process, transport, actuator, busy_poll):
     """The controller node fits the wind in a worker process, the in-process loop inline: same run."""
     if busy_poll:
-        config = load_config(None, overrides={"simulation.duration_s": SECONDS, "array.telescopes": TWO_UTS,
+        config = load_plant_config(None, overrides={"simulation.duration_s": SECONDS, "array.telescopes": TWO_UTS,
                                               "links.busy_poll": True})
     over = run_over_links(config, "prex+woofer", SECONDS, woofer_gain=GAIN, crossover_hz=0.0,
                           transport=transport, actuator=actuator)
@@ -127,7 +127,7 @@ def test_a_controller_slower_to_start_than_links_start_timeout_is_a_clear_error(
         time.sleep(6.0)
 
     monkeypatch.setattr(realtime_loop, "_warm_up", slow_warm_up)
-    config = load_config(None, overrides={"simulation.duration_s": SECONDS, "array.telescopes": TWO_UTS,
+    config = load_plant_config(None, overrides={"simulation.duration_s": SECONDS, "array.telescopes": TWO_UTS,
                                           "links.start_timeout_s": 2.0})
     with pytest.raises(RuntimeError, match=r"plant process exited .*links\.start_timeout_s = 2\.0 s"):
         run_over_links(config, "prex+woofer", SECONDS, woofer_gain=GAIN, crossover_hz=0.0)
@@ -136,7 +136,7 @@ def test_a_controller_slower_to_start_than_links_start_timeout_is_a_clear_error(
 
 @pytest.fixture(scope="module")
 def six_seconds():
-    return load_config(None, overrides={"simulation.duration_s": 6.0, "array.telescopes": TWO_UTS})
+    return load_plant_config(None, overrides={"simulation.duration_s": 6.0, "array.telescopes": TWO_UTS})
 
 
 def _stall_then(restart: bool) -> dict:

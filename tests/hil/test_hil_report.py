@@ -10,7 +10,7 @@ import pytest
 from hil_sim.plant import HILPlant
 from hil_sim.recording.recorder import TelemetryRecorder
 from prex_ctrl.hil.in_process import compare_modes
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 from prex_ctrl.reporting.hil_report import write_hil_report
 
 TWO_UTS = [{"name": "U1", "x_m": -9.925, "y_m": -20.335}, {"name": "U2", "x_m": 14.887, "y_m": 30.502}]
@@ -23,7 +23,7 @@ def prex(*args):
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
-    config = load_config(None, overrides={"simulation.duration_s": 6.0, "array.telescopes": TWO_UTS})
+    config = load_plant_config(None, overrides={"simulation.duration_s": 6.0, "array.telescopes": TWO_UTS})
     recorder = TelemetryRecorder(HILPlant(config))
     results = compare_modes(config, 6.0, open_step_observer=recorder.add)
     folder = tmp_path_factory.mktemp("report")

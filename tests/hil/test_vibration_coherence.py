@@ -3,11 +3,11 @@
 import numpy as np
 
 from prex_ctrl.hil.in_process import run_closed_loop
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 
 
 def coherences(preset: str) -> tuple[np.ndarray, np.ndarray]:
-    result = run_closed_loop(load_config(preset, overrides={"simulation.duration_s": 12.0}), "open", 12.0)
+    result = run_closed_loop(load_plant_config(preset, overrides={"simulation.duration_s": 12.0}), "open", 12.0)
     return result.prex_coherence(0.2, 1.0, "ft"), result.prex_coherence(1.0, 3.0, "ft")
 
 

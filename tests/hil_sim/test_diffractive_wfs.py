@@ -13,7 +13,7 @@ from hil_sim.ao.pupil import Pupil
 from hil_sim.ao.shack_hartmann import ARCSEC, ShackHartmann
 from hil_sim.ao.shack_hartmann_diffractive import DiffractiveShackHartmann, default_subsamples
 from hil_sim.ao.telescope import wavefront_sensor_from_config
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 
 WAVELENGTH = 1.95e-6  # CIAO (DESIGN.md)
 
@@ -116,11 +116,11 @@ def test_noisy_sensor_needs_an_rng_and_a_corner_grid(pupil):
 
 
 def test_config_chooses_the_model_and_the_default_stays_geometric(pupil):
-    cfg = load_config("vlti_gravity")
+    cfg = load_plant_config("vlti_gravity")
     assert cfg.wfs.model == "geometric"
     default = wavefront_sensor_from_config(pupil, cfg.wfs, 1e-8)
     assert type(default) is ShackHartmann and default.noise_rms_rad == 1e-8
-    wfs = wavefront_sensor_from_config(pupil, load_config("vlti_gravity", overrides={"wfs.model": "diffractive"}).wfs)
+    wfs = wavefront_sensor_from_config(pupil, load_plant_config("vlti_gravity", overrides={"wfs.model": "diffractive"}).wfs)
     assert isinstance(wfs, DiffractiveShackHartmann)
     assert (wfs.field_pixels, wfs.wavelength_m) == (4, WAVELENGTH)
     assert wfs.pixel_scale_rad == pytest.approx(0.5 * ARCSEC)
@@ -274,7 +274,7 @@ def test_threshold_removes_the_read_noise_floor(pupil):
 
 @pytest.fixture(scope="module")
 def diffractive_plant():
-    cfg = load_config("vlti_gravity", overrides={
+    cfg = load_plant_config("vlti_gravity", overrides={
         "simulation.duration_s": 1.0, "wfs.model": "diffractive",
         "array.telescopes": [{"name": "U1", "x_m": 0.0, "y_m": 0.0}],
     })
@@ -284,8 +284,8 @@ def diffractive_plant():
 def test_interaction_matrix_is_calibrated_through_the_images(diffractive_plant, pupil):
     tel = diffractive_plant.telescopes[0]
     assert isinstance(tel.wfs, DiffractiveShackHartmann)
-    cfg = load_config("vlti_gravity")
-    geometric_im = HILPlant(load_config("vlti_gravity", overrides={
+    cfg = load_plant_config("vlti_gravity")
+    geometric_im = HILPlant(load_plant_config("vlti_gravity", overrides={
         "simulation.duration_s": 0.1, "array.telescopes": [{"name": "U1", "x_m": 0.0, "y_m": 0.0}]})).interaction_matrix
     im = diffractive_plant.interaction_matrix
     assert im.shape == geometric_im.shape and cfg.dm.tip_tilt_mirror
@@ -323,7 +323,7 @@ def prex_turnover_hz(**wfs_overrides) -> float:
     from prex_ctrl.estimation.spectra import psd, turnover_frequency
     from hil_sim.recording.recorder import record_run
 
-    cfg = load_config("vlti_gravity", overrides={
+    cfg = load_plant_config("vlti_gravity", overrides={
         "simulation.duration_s": 10.0, "simulation.seed": 1, "wfs.model": "diffractive",
         "array.telescopes": [{"name": "U1", "x_m": -9.925, "y_m": -20.335}, {"name": "U2", "x_m": 14.887, "y_m": 30.502}],
         **{f"wfs.{key}": value for key, value in wfs_overrides.items()},

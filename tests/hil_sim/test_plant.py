@@ -9,11 +9,11 @@ from drivers.files.aot import read_aot, verify_aot
 from drivers.files.npz import read_npz
 from hil_sim.plant import HILPlant
 from hil_sim.recording.recorder import record_run
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 
 
 def short_plant(seconds: float = 2.0, preset: str = "vlti_gravity", **overrides) -> HILPlant:
-    return HILPlant(load_config(preset, overrides={"simulation.duration_s": seconds, **overrides}))
+    return HILPlant(load_plant_config(preset, overrides={"simulation.duration_s": seconds, **overrides}))
 
 
 def collect(plant: HILPlant, telescope: int = 0, after_s: float = 0.0):
@@ -148,7 +148,7 @@ def test_recorded_run_round_trips_through_npz_and_verified_aot(tmp_path: Path):
 
 def test_vibrations_enter_the_optical_path_but_not_the_wfs():
     quiet = short_plant(0.4)
-    shaky = HILPlant(load_config("vlti_vibrations", overrides={"simulation.duration_s": 0.4}))
+    shaky = HILPlant(load_plant_config("vlti_vibrations", overrides={"simulation.duration_s": 0.4}))
     a, b = quiet.evolve_until(0.4), shaky.evolve_until(0.4)
     extra = np.array([s.path_m - s.true_piston_m for s in b])
     np.testing.assert_array_equal([s.true_piston_m for s in a], [s.true_piston_m for s in b])

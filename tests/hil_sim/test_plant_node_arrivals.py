@@ -25,7 +25,7 @@ from drivers.wire.ao import decode_ao_frame
 from hil_sim.nodes.delay_line_node import NO_TIMESTAMP, CommandReceipts, ReceiptBatch
 from hil_sim.nodes.delay_line_node_zmq import ZmqDelayLineNode
 from hil_sim.nodes.plant_node import PlantNode, PlantRun, SetpointArrivals
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 
 TWO_UTS = [{"name": "U1", "x_m": -9.925, "y_m": -20.335}, {"name": "U2", "x_m": 14.887, "y_m": 30.502}]
 TRACK, HOLD = int(Command.TRACK), int(Command.HOLD)
@@ -43,7 +43,7 @@ def _overrides(actuator: str, seconds: float) -> dict:
 
 
 def _config(actuator: str, seconds: float):
-    return load_config(None, overrides=_overrides(actuator, seconds))
+    return load_plant_config(None, overrides=_overrides(actuator, seconds))
 
 
 class ScriptedController(threading.Thread):
@@ -320,7 +320,7 @@ def test_zmq_node_stamps_accepted_commands_at_receipt_and_skips_stale_ones():
 
 def test_the_plant_waits_links_start_timeout_for_its_controller_then_names_it():
     """Nobody answers: the plant gives up after config.links.start_timeout_s, saying so."""
-    config = load_config(None, overrides={**_overrides("zmq", 1.0), "links.start_timeout_s": 1.5})
+    config = load_plant_config(None, overrides={**_overrides("zmq", 1.0), "links.start_timeout_s": 1.5})
     with PlantNode(config) as pn:
         assert pn.start_timeout_s == 1.5
         t0 = time.monotonic()

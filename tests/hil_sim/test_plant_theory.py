@@ -5,13 +5,13 @@ import pytest
 from scipy.signal import welch
 
 from hil_sim.plant import HILPlant
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 from hil_sim.theory import gtilt_variance_one_axis, single_aperture_piston_psd_opd
 
 
 def test_wfs_tip_tilt_variance_matches_the_g_tilt_theory():
     # 60 s at 25 m/s: 1.5 km of turbulence under each of the 4 UTs.
-    cfg = load_config(
+    cfg = load_plant_config(
         overrides={
             "simulation.duration_s": 60.0,
             "atmosphere.layers": [
@@ -58,7 +58,7 @@ def _cross_correlation_peak(a: np.ndarray, b: np.ndarray, valid: np.ndarray) -> 
 @pytest.mark.parametrize("direction_deg", [30.0, 200.0])
 def test_slope_pattern_moves_by_v_dt(direction_deg):
     speed, lag_s = 10.0, 0.1
-    cfg = load_config(
+    cfg = load_plant_config(
         "gravity_plus",
         overrides={
             "simulation.duration_s": 1.0,
@@ -82,7 +82,7 @@ def test_slope_pattern_moves_by_v_dt(direction_deg):
 
 
 def test_plant_true_piston_psd_follows_the_17_3_law():
-    plant = HILPlant(load_config(overrides={"simulation.duration_s": 40.0}))
+    plant = HILPlant(load_plant_config(overrides={"simulation.duration_s": 40.0}))
     times = np.arange(0.0, 40.0, 2e-3)
     piston = np.array(
         [[tel.piston_m(s.opd_m(t)) for tel, s in zip(plant.telescopes, plant._samplers)] for t in times]

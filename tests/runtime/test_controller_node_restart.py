@@ -17,7 +17,7 @@ from drivers.zmq_security import LinkSecurity
 from hil_sim.plant import HILPlant
 from hil_sim.nodes.rtc_emulator import EmulatedRTC
 from prex_ctrl.runtime.node import ControllerNode, RTCRestartError, static_changes
-from prex_ctrl.config import load_config
+from hil_sim.config import load_plant_config
 
 TWO_UTS = [{"name": "U1", "x_m": -9.925, "y_m": -20.335}, {"name": "U2", "x_m": 14.887, "y_m": 30.502}]
 PERIOD_NS = 2_000_000  # 500 Hz
@@ -25,7 +25,7 @@ PERIOD_NS = 2_000_000  # 500 Hz
 
 @pytest.fixture(scope="module")
 def static():
-    config = load_config(None, overrides={"simulation.duration_s": 1.0, "array.telescopes": TWO_UTS})
+    config = load_plant_config(None, overrides={"simulation.duration_s": 1.0, "array.telescopes": TWO_UTS})
     plant = HILPlant(config, seed=1)
     with EmulatedRTC.from_plant(plant, telemetry_endpoint="inproc://static-only",
                                 static_endpoint="inproc://static-only-rep",
@@ -35,7 +35,7 @@ def static():
 
 @pytest.fixture
 def setup(tmp_path, static):
-    config = load_config(None, overrides={
+    config = load_plant_config(None, overrides={
         "simulation.duration_s": 1.0, "array.telescopes": TWO_UTS, "links.actuator": "virtual",
         "links.telemetry_endpoint": f"ipc://{tmp_path}/telemetry", "links.static_endpoint": f"ipc://{tmp_path}/static",
         "links.status_endpoint": f"ipc://{tmp_path}/status", "controller.wind_fit_runner": "inline"})

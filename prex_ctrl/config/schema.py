@@ -1,0 +1,382 @@
+"""The controller's configuration schema: the instrument it works with, its loop and its links.
+
+Sections (``docs/user_guide.md`` has the full key reference):
+
+- the instrument, as the controller sees it: ``telescope`` (aperture), ``ao`` (the AO loop's
+  rate and delay), ``array`` (telescopes and stations), ``fringe_tracker`` (its rate, latency
+  and photon budget, which set the woofer's rate and noise);
+- the controller: ``controller`` (mode, woofer, P-REx windows) and ``actuator_limits`` (what the
+  real delay line accepts);
+- the links: ``links`` (endpoints, actuator backend, CAN bus, security).
+
+The plant's own models (atmosphere, WFS noise, mirrors, delay-line dynamics, vibrations, the
+simulation clock) are the plant's schema, ``hil_sim.config``, which extends :class:`Config`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from prex_ctrl.config.loader import ConfigError, bounded, non_negative, positive
+
+__all__ = ["TelescopeConfig", "AOLoopConfig", "StationConfig", "ArrayConfig", "FringeTrackerConfig",
+           "ControllerConfig", "SecurityConfig", "CanBusConfig", "LinksConfig",
+           "ActuatorLimitsConfig", "Config", "CONTROLLER_MODES", "WIND_FIT_RUNNERS",
+           "ACTUATOR_BACKENDS"]
+
+#: Controller modes (``controller.mode``).
+CONTROLLER_MODES = ("open", "woofer", "prex+woofer")
+
+#: Where the controller node fits the wind (``controller.wind_fit_runner``;
+#: :data:`prex_ctrl.estimation.wind_fit_runner.FIT_RUNNERS`).
+WIND_FIT_RUNNERS = ("process", "inline")
+
+#: Piston-actuator backends known to the driver registry (``links.actuator``).
+ACTUATOR_BACKENDS = ("virtual", "can", "zmq")
+
+
+@dataclass(frozen=True)
+class TelescopeConfig:
+    """Pupil of every telescope of the array.
+
+    Attributes
+    ----------
+    diameter_m : float
+        Outer pupil diameter, m.
+    central_obstruction_m : float
+        Diameter of the central obstruction, m (0 for none).
+    pupil_pixels_per_subaperture : int
+        Pupil sampling of the simulation: pixels across one subaperture.
+    """
+
+    diameter_m: float = bounded(0.1, 50.0)
+    central_obstruction_m: float = non_negative()
+    pupil_pixels_per_subaperture: int = bounded(2, 32)
+
+    def check(self, path: str) -> None:
+        if self.central_obstruction_m >= self.diameter_m:
+            raise ConfigError(
+                f"{path}.central_obstruction_m: must be < diameter_m "
+                f"({self.diameter_m} m), got {self.central_obstruction_m} m"
+            )
+
+
+@dataclass(frozen=True)
+class AOLoopConfig:
+    """Integrator AO loop.
+
+    Attributes
+    ----------
+    frame_rate_hz : float
+        WFS frame rate, Hz.
+    loop_gain : float
+        Integrator gain.
+    loop_delay_frames : int
+        k >= 1: the residual slopes of frame n are measured with the commands
+        of frame n - k applied, so S_pol[n] = S_res[n] + IM @ V[n - k].
+    integrator_leak : float
+        Leak per frame, 0 for a pure integrator.
+    regularisation : float
+        Tikhonov weight of the reconstructor, relative to the largest
+        eigenvalue of IM^T IM.
+    """
+
+    frame_rate_hz: float = bounded(1.0, 1e4)
+    loop_gain: float = bounded(0.0, 1.0, low_open=True)
+    loop_delay_frames: int = bounded(1, 10)
+    integrator_leak: float = bounded(0.0, 0.5)
+    regularisation: float = bounded(0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class StationConfig:
+    """A telescope at its station, VLTI frame coordinates (m)."""
+
+    name: str
+    x_m: float = bounded(-1e4, 1e4)
+    y_m: float = bounded(-1e4, 1e4)
+
+
+@dataclass(frozen=True)
+class ArrayConfig:
+    """The interferometric array: its telescopes and their stations."""
+
+    telescopes: list[StationConfig] = field(default_factory=list)
+
+    def check(self, path: str) -> None:
+        if not self.telescopes:
+            raise ConfigError(f"{path}.telescopes: at least one telescope is required")
+        names = [t.name for t in self.telescopes]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"{path}.telescopes: names must be unique, got {names}")
+
+
+@dataclass(frozen=True)
+class FringeTrackerConfig:
+    """Fringe tracker measuring the residual OPD of every baseline.
+
+    Attributes
+    ----------
+    rate_hz : float
+        Measurement rate, Hz (exposure = 1 / rate).
+    latency_s : float
+        Delay from the end of an exposure to the measurement being available, s.
+    wavelength_m : float
+        Fringe-tracking wavelength, m.
+    photons_per_exposure : float
+        Photons per baseline per exposure (sets the noise).
+    visibility : float
+        Fringe visibility.
+    noise_rms_m : float or None
+        Explicit OPD noise rms, m; overrides the photon-noise estimate.
+    """
+
+    rate_hz: float = positive()
+    latency_s: float = non_negative()
+    wavelength_m: float = bounded(5e-7, 2e-5)
+    photons_per_exposure: float = positive()
+    visibility: float = bounded(0.0, 1.0, low_open=True)
+    noise_rms_m: float | None = non_negative(default=None)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """The production controller's settings (``prex run``; ``prex hil`` and ``prex tune`` tune their own).
+
+    Attributes
+    ----------
+    mode : {"open", "woofer", "prex+woofer"}
+        ``open``: delay lines held; ``woofer``: fringe-tracker loop alone; ``prex+woofer``:
+        P-REx feed-forward plus the woofer.
+    woofer_gain : float
+        Woofer integrator gain per FT measurement (``prex tune`` designs it).
+    crossover_hz : float
+        Tweeter high-pass crossover, Hz (0 = none).
+    wind_window_s : float
+        Telemetry window of each wind fit, s.
+    wind_every_s : float
+        Interval between wind fits, s.
+    wind_fit_delay_s : float
+        From the end of a wind fit's window to the frame its wind takes effect, s (shorter than
+        ``wind_every_s``): the time the fit has off the frame path. The same in every run of a
+        config, so where the fit runs does not change the result.
+    wind_fit_runner : {"process", "inline"}
+        Where the controller node (``prex run``, ``prex hil`` over links) fits the wind:
+        ``process``, a worker process beside the frame path (no 6-15 ms fit inside a frame);
+        ``inline``, in the frame path. The in-process loop (``--links in-process``) and the
+        offline tools always fit inline.
+    """
+
+    mode: str = "prex+woofer"
+    woofer_gain: float = bounded(0.0, 2.0, low_open=True, default=0.3)
+    crossover_hz: float = non_negative(default=0.0)
+    wind_window_s: float = bounded(0.1, 60.0, default=2.0)
+    wind_every_s: float = bounded(0.01, 60.0, default=1.0)
+    wind_fit_delay_s: float = bounded(0.0, 10.0, default=0.1)
+    wind_fit_runner: str = "process"
+
+    def check(self, path: str) -> None:
+        if self.mode not in CONTROLLER_MODES:
+            raise ConfigError(f"{path}.mode: expected one of {', '.join(CONTROLLER_MODES)}, got {self.mode!r}")
+        if self.wind_fit_runner not in WIND_FIT_RUNNERS:
+            raise ConfigError(f"{path}.wind_fit_runner: expected one of {', '.join(WIND_FIT_RUNNERS)}, "
+                              f"got {self.wind_fit_runner!r}")
+        if not self.wind_fit_delay_s < self.wind_every_s:
+            raise ConfigError(f"{path}.wind_fit_delay_s: must be shorter than wind_every_s "
+                              f"({self.wind_every_s} s), got {self.wind_fit_delay_s} s")
+
+
+@dataclass(frozen=True)
+class SecurityConfig:
+    """ZeroMQ transport security (prex-wire 1, "Security").
+
+    Every TCP endpoint uses CURVE; plain sockets are refused unless ``allow_plain`` is true
+    and the endpoint is ipc or loopback TCP. Key files are those written by
+    ``zmq.auth.create_certificates`` (``NAME.key`` public, ``NAME.key_secret`` secret).
+
+    Attributes
+    ----------
+    curve : bool
+        Use CURVE authentication and encryption.
+    allow_plain : bool
+        Allow unencrypted sockets on ipc and loopback TCP only.
+    server_secret_key_file, server_public_key_file : str or None
+        Key pair of the binding side (RTC, actuator node, controller status).
+    client_secret_key_file, client_public_key_file : str or None
+        Key pair of the connecting side.
+    authorized_clients_dir : str or None
+        Directory of the public keys a server accepts; any other client is refused.
+    """
+
+    curve: bool = False
+    allow_plain: bool = True
+    server_secret_key_file: str | None = None
+    server_public_key_file: str | None = None
+    client_secret_key_file: str | None = None
+    client_public_key_file: str | None = None
+    authorized_clients_dir: str | None = None
+
+    def check(self, path: str) -> None:
+        if self.curve:
+            for name in ("server_public_key_file", "client_secret_key_file", "client_public_key_file"):
+                if getattr(self, name) is None:
+                    raise ConfigError(f"{path}.{name}: required when curve = true")
+
+
+@dataclass(frozen=True)
+class CanBusConfig:
+    """python-can bus of the CAN actuator backend.
+
+    Attributes
+    ----------
+    interface : str
+        python-can interface: ``"virtual"`` (in-process twin), ``"udp_multicast"`` (between
+        processes on one host), ``"socketcan"`` (hardware).
+    channel : str
+        Channel of that interface (e.g. ``"can0"``, a multicast group address).
+    bitrate : int
+        Bus bit rate, bit/s (used by hardware interfaces).
+    port : int or None
+        UDP port of the ``udp_multicast`` interface (None: python-can's default).
+    """
+
+    interface: str = "virtual"
+    channel: str = "prex"
+    bitrate: int = bounded(10_000, 8_000_000, default=1_000_000)
+    port: int | None = bounded(1, 65535, default=None)
+
+    @property
+    def bus_options(self) -> dict:
+        """Extra keyword arguments of ``can.Bus`` for this interface."""
+        return {} if self.port is None else {"port": self.port}
+
+
+@dataclass(frozen=True)
+class LinksConfig:
+    """Real-time links: AO telemetry in, actuator commands out (docs/protocol.md).
+
+    Attributes
+    ----------
+    telemetry_endpoint : str
+        RTC telemetry PUB (the RTC binds; the controller connects).
+    static_endpoint : str
+        RTC static-data REP.
+    fringe_endpoint : str or None
+        Fringe-tracker measurements PUB; None = on the telemetry socket.
+    status_endpoint : str
+        Controller status PUB (the controller binds).
+    status_rate_hz : float
+        Controller status rate, Hz.
+    stall_timeout_s : float
+        Telemetry silence after which the tweeter freezes and the actuator holds, s.
+    request_timeout_s : float
+        Timeout of one static-data request, s (retried ``request_retries`` times).
+    request_retries : int
+        Static-data request attempts.
+    actuator : {"virtual", "can", "zmq"}
+        Actuator backend (driver registry name).
+    actuator_command_endpoint, actuator_status_endpoint : str
+        ZeroMQ actuator node: command SUB and status PUB (the node binds).
+    delay_lines : list of int
+        Delay-line index (0-7, as on CAN) of each telescope, in ``array.telescopes`` order;
+        empty = 0, 1, 2, ...
+    send_retries : int
+        Transport retries of one setpoint before the safe state.
+    actuator_status_timeout_s : float
+        An actuator silent for longer is an alarm and the safe state, s.
+    can : CanBusConfig
+        The CAN bus.
+    security : SecurityConfig
+        CURVE keys and the plain-socket policy.
+    busy_poll : bool
+        The controller spins on its telemetry sockets instead of sleeping in ``poll``: saves
+        the wake-up of the frame path (~0.1-0.2 ms a frame on a VM) at the cost of a whole
+        core; only with a core to spare (an isolated CPU), never on a shared machine.
+    start_timeout_s : float
+        HIL runs (`prex hil` over the links): the longest the plant process waits for the
+        controller to subscribe and reach every delay line, and the controller for the plant,
+        s. On a fresh install numba compiles the controller's kernels before its first
+        command (measured 21 s on a 2-core VM), so this is generous.
+    """
+
+    telemetry_endpoint: str = "ipc:///tmp/prex-rtc-telemetry"
+    static_endpoint: str = "ipc:///tmp/prex-rtc-static"
+    fringe_endpoint: str | None = None
+    status_endpoint: str = "ipc:///tmp/prex-status"
+    status_rate_hz: float = bounded(0.1, 1000.0, default=10.0)
+    stall_timeout_s: float = bounded(1e-3, 60.0, default=0.1)
+    request_timeout_s: float = bounded(1e-3, 60.0, default=1.0)
+    request_retries: int = bounded(1, 100, default=3)
+    actuator: str = "zmq"
+    actuator_command_endpoint: str = "ipc:///tmp/prex-dl-command"
+    actuator_status_endpoint: str = "ipc:///tmp/prex-dl-status"
+    delay_lines: list[int] = field(default_factory=list)
+    send_retries: int = bounded(0, 100, default=3)
+    actuator_status_timeout_s: float = bounded(1e-3, 60.0, default=0.5)
+    can: CanBusConfig = field(default_factory=CanBusConfig)
+    security: SecurityConfig = field(default_factory=SecurityConfig)
+    busy_poll: bool = False
+    start_timeout_s: float = bounded(1.0, 3600.0, default=120.0)
+
+    def check(self, path: str) -> None:
+        if self.actuator not in ACTUATOR_BACKENDS:
+            raise ConfigError(f"{path}.actuator: expected one of {', '.join(ACTUATOR_BACKENDS)}, "
+                              f"got {self.actuator!r}")
+        for i, line in enumerate(self.delay_lines):
+            if not 0 <= line <= 7:
+                raise ConfigError(f"{path}.delay_lines[{i}]: delay-line index 0-7 (CAN id nibble), got {line}")
+        if len(set(self.delay_lines)) != len(self.delay_lines):
+            raise ConfigError(f"{path}.delay_lines: indices must be distinct, got {self.delay_lines}")
+
+
+@dataclass(frozen=True)
+class ActuatorLimitsConfig:
+    """What the real delay-line actuator accepts: the controller's safety limits.
+
+    These are the limits of the hardware the commands go to, set by the controller's side
+    (``[actuator_limits]``), not read from the simulated delay line's model (``[delay_line]``):
+    the two are different things that the default presets happen to set alike.
+
+    Attributes
+    ----------
+    stroke_m : float
+        Total accepted stroke of the OPD setpoint, m (commands are clipped to +-stroke_m / 2
+        about the centre).
+    slew_rate_m_s : float
+        Largest accepted rate of change of the setpoint, m/s (per command period:
+        slew_rate_m_s / frame rate).
+    """
+
+    stroke_m: float = positive()
+    slew_rate_m_s: float = positive()
+
+
+@dataclass(frozen=True, kw_only=True)
+class Config:
+    """What the controller needs of a run's configuration.
+
+    ``hil_sim.config.PlantConfig`` extends it with the plant's sections; the controller's code
+    takes either.
+    """
+
+    telescope: TelescopeConfig
+    ao: AOLoopConfig
+    array: ArrayConfig
+    fringe_tracker: FringeTrackerConfig
+    actuator_limits: ActuatorLimitsConfig
+    links: LinksConfig = field(default_factory=LinksConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    name: str = ""
+
+    def check(self, path: str) -> None:
+        n_lines = len(self.links.delay_lines)
+        if n_lines and n_lines != len(self.array.telescopes):
+            raise ConfigError(
+                f"links.delay_lines: one delay-line index per telescope ({len(self.array.telescopes)} "
+                f"in array.telescopes), got {n_lines}"
+            )
+
+    @property
+    def delay_line_indices(self) -> list[int]:
+        """Delay-line index of each telescope (``links.delay_lines``, default 0, 1, 2, ...)."""
+        return list(self.links.delay_lines) or list(range(len(self.array.telescopes)))
