@@ -1,4 +1,4 @@
-"""Closed-loop HIL tables (issue 4) and the per-frame controller step timing.
+"""Closed-loop HIL tables and the per-frame controller step timing.
 
 Run::
 

@@ -1,4 +1,4 @@
-"""Microbenchmark of the controller's per-frame driver path (issue 5): telemetry in, commands out.
+"""Microbenchmark of the controller's per-frame driver path: telemetry in, commands out.
 
 In one process, over real ZeroMQ sockets (inproc by default, or ipc or loopback tcp), this times:
 

@@ -6,7 +6,7 @@ sampled at the pixel *corners*, an (N p + 1) x (N p + 1) grid, so that the
 gradient over a pixel is that of the bilinear patch through its four corners
 and the subaperture slopes cover the subaperture's full width.
 
-Axes (DESIGN.md): pixel (i, j) sits at x = j dx, y = i dx relative to the
+Axes (docs/conventions.md): pixel (i, j) sits at x = j dx, y = i dx relative to the
 pupil's lower-left corner; rows are y, columns x.
 """
 

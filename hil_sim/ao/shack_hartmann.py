@@ -92,7 +92,7 @@ class ShackHartmann:
     Notes
     -----
     The slope operator is a sparse matrix ``G`` of shape (2 V, (Np+1)^2)
-    acting on the corner samples; its rows follow DESIGN.md's order: the
+    acting on the corner samples; its rows follow the order of docs/conventions.md: the
     x-slopes of the valid subapertures in row-major order, then the y-slopes.
     """
 

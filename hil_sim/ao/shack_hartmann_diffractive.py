@@ -169,7 +169,7 @@ class DiffractiveShackHartmann:
         # Sub-sample (a) of pixel (r) inside a subaperture: fractional offset in the pixel.
         local = np.arange(size)
         pix, frac = local // q, (local % q + 0.5) / q
-        si, sj = np.nonzero(pupil.subap_mask)  # row-major, DESIGN.md's order
+        si, sj = np.nonzero(pupil.subap_mask)  # row-major, the order of docs/conventions.md
         rows = (si[:, None] * p + pix[None, :])[:, :, None] * np.ones(size, int)[None, None, :]
         cols = (sj[:, None] * p + pix[None, :])[:, None, :] * np.ones(size, int)[None, :, None]
         fy = np.broadcast_to(frac[None, :, None], rows.shape)

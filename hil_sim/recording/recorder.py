@@ -1,6 +1,6 @@
 """Recording a plant run as telemetry files, one per telescope.
 
-A run is written in the formats of DESIGN.md: the project's NPZ (with the
+A run is written in the formats of docs/conventions.md: the project's NPZ (with the
 simulator's truth) and the community's AOT FITS through aotpy, with the
 simulated atmosphere and the telescope described in it, so later tools (or
 other AO software) can replay it.

@@ -15,7 +15,7 @@ from hil_sim.ao.shack_hartmann_diffractive import DiffractiveShackHartmann, defa
 from hil_sim.ao.telescope import wavefront_sensor_from_config
 from hil_sim.config import load_plant_config
 
-WAVELENGTH = 1.95e-6  # CIAO (DESIGN.md)
+WAVELENGTH = 1.95e-6  # CIAO (docs/conventions.md)
 
 
 @pytest.fixture(scope="module")
