@@ -165,9 +165,9 @@ def format_designs(designs: dict, baselines: list[str], source: str) -> str:
 def write_figures(designs: dict, spectra, config: Config, noise_rms_m: float, directory: str | Path) -> list[Path]:
     """Bode and rejection plots of both designs (``bode_<mode>.png``, ``rejection_<mode>.png``);
     the rejection plot with the woofer's input (the baselines' mean OPD PSD; with P-REx the OPD
-    less the high-passed P-REx OPD, :func:`prex_ctrl.design.tuning.woofer_input_psd` with the
+    less the high-passed P-REx OPD, :func:`prex_ctrl.design.residual_budget.woofer_input_psd` with the
     P-REx error taken as uncorrelated, exact for a zero crossover) and the FT noise."""
-    from prex_ctrl.design.tuning import woofer_input_psd
+    from prex_ctrl.design import woofer_input_psd
     from prex_ctrl.reporting.loop_plots import plot_bode, plot_rejection
     from prex_ctrl.reporting.replay_plots import whitened_psd
 

@@ -3,15 +3,17 @@
 P-REx predicts each telescope's cumulative piston ``P_i[n]``
 (:class:`prex_ctrl.estimation.piston.PistonPredictor`). Its error is a drift that grows at
 low frequency (P-REx is cumulative; Perera et al. 2021, sec. 5), so the tweeter only keeps
-what is above the crossover ``f_c`` and leaves the rest to the fringe-tracker woofer: the
-complementary split of issue 4. Per telescope and AO frame (``dt = 1/ao_rate_hz``)::
+what is above the crossover ``f_c`` and leaves the rest to the fringe-tracker woofer (the
+complementary split). Per telescope and AO frame (``dt = 1/ao_rate_hz``)::
 
     h[n] = a (h[n-1] + P[n] - P[n-1]),       a = exp(-2 pi f_c dt)          (1)
     c[n] = c[n-1] + w[n] (h[n] - h[n-1])                                    (2)
 
-(1) is exactly :func:`prex_ctrl.design.tuning.crossover_highpass`,
-``H_hp(z) = a (1 - z^-1) / (1 - a z^-1)``, whose complement ``1 - H_hp`` is the one-pole
-low-pass the woofer is tuned to own; ``f_c = 0`` gives ``a = 1``, no high-pass. (2) applies
+(1) is the crossover high-pass of :mod:`prex_ctrl.control.highpass`,
+``H_hp(z) = a (1 - z^-1) / (1 - a z^-1)`` with its pole
+(:func:`~prex_ctrl.control.highpass.crossover_pole`), the filter the loop design models:
+its complement ``1 - H_hp`` is the one-pole low-pass the woofer is tuned to own;
+``f_c = 0`` gives ``a = 1``, no high-pass. (2) applies
 the gate weight ``w`` in [0, 1] (:class:`prex_ctrl.control.gate.TweeterGate`) to the
 *increments*: with ``w = 1`` the command is the high-passed piston, ``c = h``; a fade to
 ``w = 0`` freezes the command where it is, and a fade-in continues from there instead of
@@ -34,7 +36,8 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from prex_ctrl.validation import positive_finite
+from prex_ctrl.control.highpass import crossover_pole
+from prex_ctrl.validation import integer_at_least, non_negative_finite, positive_finite
 
 __all__ = ["Tweeter"]
 
@@ -90,16 +93,9 @@ class Tweeter:
 
     def __init__(self, n_telescopes: int, ao_rate_hz: float, crossover_hz: float,
                  reference: int | None = 0) -> None:
-        if isinstance(n_telescopes, bool) or not isinstance(n_telescopes, (int, np.integer)) or n_telescopes < 2:
-            raise ValueError(f"n_telescopes must be an integer >= 2, got {n_telescopes!r}")
-        n = int(n_telescopes)
+        n = integer_at_least(n_telescopes, "n_telescopes", 2)
         rate = positive_finite(ao_rate_hz, "ao_rate_hz", "Hz")
-        try:
-            fc = float(crossover_hz)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"crossover_hz must be a finite number >= 0 Hz, got {crossover_hz!r}") from exc
-        if not (math.isfinite(fc) and fc >= 0.0):
-            raise ValueError(f"crossover_hz must be a finite number >= 0 Hz (0: no high-pass), got {crossover_hz!r}")
+        fc = non_negative_finite(crossover_hz, "crossover_hz", "Hz (0: no high-pass)")
         if reference is not None:
             if isinstance(reference, bool) or not isinstance(reference, (int, np.integer)) \
                     or not 0 <= int(reference) < n:
@@ -108,7 +104,7 @@ class Tweeter:
         self._n = n
         self._rate = rate
         self._fc = fc
-        self._a = math.exp(-2.0 * math.pi * fc / rate)
+        self._a = crossover_pole(fc, rate)
         self._reference = reference
         self._ref = -1 if reference is None else reference
         self._p_prev = np.zeros(n)
@@ -141,7 +137,7 @@ class Tweeter:
 
     @property
     def pole(self) -> float:
-        """``a = exp(-2 pi f_c dt)`` of the high-pass (1)."""
+        """``a = exp(-2 pi f_c dt)`` of the high-pass (1) (:func:`~prex_ctrl.control.highpass.crossover_pole`)."""
         return self._a
 
     @property

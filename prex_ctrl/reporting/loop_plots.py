@@ -1,4 +1,4 @@
-"""Bode and rejection plots of the woofer loop (:class:`prex_ctrl.design.tuning.LoopModel`), as PNG.
+"""Bode and rejection plots of the woofer loop (:class:`prex_ctrl.design.loop_model.LoopModel`), as PNG.
 
 Figures are drawn on matplotlib ``Figure`` objects with the Agg canvas (no pyplot, no
 global state, no display needed) and written to the given path.
@@ -14,7 +14,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from numpy.typing import ArrayLike
 
-from prex_ctrl.design.tuning import LoopModel, residual_budget
+from prex_ctrl.design import LoopModel, residual_budget
 
 __all__ = ["plot_bode", "plot_rejection"]
 
@@ -23,7 +23,7 @@ _BOX = {"boxstyle": "round,pad=0.2", "facecolor": "white", "edgecolor": "none", 
 
 def _check_loop(loop: object) -> LoopModel:
     if not isinstance(loop, LoopModel):
-        raise ValueError(f"loop must be a LoopModel (see prex_ctrl.design.tuning.woofer_loop), got {type(loop).__name__}")
+        raise ValueError(f"loop must be a LoopModel (see prex_ctrl.design.loop_model.woofer_loop), got {type(loop).__name__}")
     return loop
 
 
@@ -61,7 +61,7 @@ def plot_bode(loop: LoopModel, path: str | PathLike[str], f_hz: ArrayLike | None
     Parameters
     ----------
     loop : LoopModel
-        The loop (:func:`prex_ctrl.design.tuning.woofer_loop`).
+        The loop (:func:`prex_ctrl.design.loop_model.woofer_loop`).
     path : str or path-like
         Output ``.png`` file.
     f_hz : array_like, optional
@@ -131,7 +131,7 @@ def plot_rejection(
 
     With ``opd_psd`` (one-sided, m^2/Hz, on ``f`` in Hz) a second panel shows it with the
     residual it leaves below the FT Nyquist frequency, :math:`|R|^2\,\mathrm{sinc}^2\,X`
-    (:class:`~prex_ctrl.design.tuning.LoopResponse`, unfolded), and, with ``noise_rms_m``,
+    (:class:`~prex_ctrl.design.loop_model.LoopResponse`, unfolded), and, with ``noise_rms_m``,
     the noise floor :math:`|CS|^2 \sigma^2/(f_s/2)` (:math:`|N|^2` with an actuator) and the predicted residual rms.
 
     Parameters

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from scipy import signal
 
 from prex_ctrl.control.limits import CommandLimiter
-from prex_ctrl.design.tuning import crossover_highpass
+from prex_ctrl.control.highpass import crossover_highpass
 from prex_ctrl.estimation.piston import PistonPredictor
 from prex_ctrl.control.tweeter import Tweeter
 from prex_ctrl.control.gate import (
@@ -244,7 +244,7 @@ def test_tweeter_and_an_ideal_woofer_are_complementary():
     assert a == pytest.approx(math.exp(-2 * math.pi * fc * DT))
     lowpass = signal.lfilter([1.0 - a], [1.0, -a], p1)             # 1 - H_hp
     np.testing.assert_allclose(hp + lowpass, p1, atol=1e-18, rtol=1e-12)
-    # and it is exactly the recursion the tuning assumes (loop_tuning.crossover_highpass)
+    # and it is exactly the recursion the tuning assumes (prex_ctrl.control.highpass.crossover_highpass)
     tf = crossover_highpass(fc, AO_HZ)
     num, den = np.ravel(tf.num[0][0]), np.ravel(tf.den[0][0])
     np.testing.assert_allclose(hp, signal.lfilter(num, den, p1), atol=1e-20, rtol=1e-12)

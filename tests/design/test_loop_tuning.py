@@ -22,7 +22,7 @@ import control
 import numpy as np
 import pytest
 
-from prex_ctrl.design.tuning import (
+from prex_ctrl.design import (
     NoAdmissibleDesignError,
     crossover_highpass,
     exposure_plant,
