@@ -1,6 +1,6 @@
 """The two-stage fringe controller: P-REx tweeter at the AO rate + fringe-tracker woofer.
 
-Issue 4's controller, per delay line (all in m)::
+Per delay line (all in m)::
 
     every FT measurement e (per baseline):
         u      = woofer.step(e)                      # total correction per baseline
@@ -16,7 +16,7 @@ Issue 4's controller, per delay line (all in m)::
 ``B`` the baseline incidence matrix and ``M`` its least-squares inverse
 (:class:`prex_ctrl.control.woofer.BaselineToDelayLines`, reference telescope or minimum norm). The
 high-pass of the tweeter and the woofer's low-frequency ownership make the complementary
-split (:mod:`prex_ctrl.control.tweeter`, :func:`prex_ctrl.design.tuning.crossover_highpass`).
+split (:mod:`prex_ctrl.control.tweeter`, :mod:`prex_ctrl.control.highpass`).
 
 Timing: setpoints leave once per AO frame; a woofer correction computed at an FT
 measurement enters at the next AO frame (it waits up to one AO frame, which belongs in the
@@ -31,16 +31,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from prex_ctrl.validation import positive_finite
 from prex_ctrl.control.limits import CommandLimiter
+from prex_ctrl.control.modes import CONTROLLER_MODES, MODE_OPEN, MODE_PREX_WOOFER, MODE_WOOFER
 from prex_ctrl.control.tweeter import Tweeter
 from prex_ctrl.control.gate import TweeterGate
 from prex_ctrl.estimation.wind_fit import WindEstimate
 from prex_ctrl.estimation.wind_kalman import WindState
 from prex_ctrl.control.woofer import BaselineToDelayLines, WooferController
 
-__all__ = ["TwoStageController", "MODES"]
-
-#: Operating modes: hold the setpoints, the fringe tracker alone, P-REx and fringe tracker.
-MODES: tuple[str, ...] = ("open", "woofer", "prex+woofer")
+__all__ = ["TwoStageController"]
 
 
 class TwoStageController:
@@ -112,7 +110,7 @@ class TwoStageController:
         stale_after_s: float = 3.0,
         reference: int | None = 0,
         centre_m: float | ArrayLike = 0.0,
-        mode: Literal["open", "woofer", "prex+woofer"] = "prex+woofer",
+        mode: Literal["open", "woofer", "prex+woofer"] = MODE_PREX_WOOFER,
         gate_options: dict | None = None,
         woofer_gain_alone: float | None = None,
     ) -> None:
@@ -131,8 +129,8 @@ class TwoStageController:
                                        leak=woofer_leak, integral_time_s=woofer_integral_time_s)
         self.gate = TweeterGate(fade_time_s, self.tweeter.dt, stale_after_s, **(gate_options or {}))
         self.limiter = CommandLimiter(n, stroke_m, slew_m_s, self.tweeter.dt, centre_m)
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if mode not in CONTROLLER_MODES:
+            raise ValueError(f"mode must be one of {CONTROLLER_MODES}, got {mode!r}")
         self._mode: str = mode
         self._n = n
         self._b = self.mapping.incidence
@@ -243,16 +241,16 @@ class TwoStageController:
         Leaving ``"open"`` restarts the loops from the held setpoints (:meth:`start`
         semantics, counters kept).
         """
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if mode not in CONTROLLER_MODES:
+            raise ValueError(f"mode must be one of {CONTROLLER_MODES}, got {mode!r}")
         old = self._mode
         if mode == old:
             return
-        if old == "open":
+        if old == MODE_OPEN:
             self._offset[:] = self._applied
             self._rebase_woofer(np.zeros(self.mapping.n_baselines))
             self.woofer.set_output(np.zeros(self.mapping.n_baselines))
-        elif old == "prex+woofer":
+        elif old == MODE_PREX_WOOFER:
             self._hand_tweeter_to_woofer()
         self._tweeter_d[:] = 0.0
         self.tweeter.reset()
@@ -267,7 +265,7 @@ class TwoStageController:
         closed and fades in on the new wind, as after :meth:`start`. The woofer runs on.
         Outside ``"prex+woofer"`` there is nothing to restart.
         """
-        if self._mode != "prex+woofer":
+        if self._mode != MODE_PREX_WOOFER:
             return
         self._hand_tweeter_to_woofer()
         self._tweeter_d[:] = 0.0
@@ -299,10 +297,10 @@ class TwoStageController:
             The woofer's delay-line correction relative to the start, m (held until the
             next measurement). In ``"open"`` mode the measurement is ignored.
         """
-        if self._mode == "open":
+        if self._mode == MODE_OPEN:
             self._ft_ignored += 1
             return self._woofer_d.copy()
-        weight = self.gate.weight if self._mode == "prex+woofer" else 0.0
+        weight = self.gate.weight if self._mode == MODE_PREX_WOOFER else 0.0
         self.woofer.gain = self.woofer_gain_alone + weight * (self.woofer_gain_prex - self.woofer_gain_alone)
         u = self.woofer.step(residual_opd)
         d = u @ self._m.T
@@ -346,14 +344,14 @@ class TwoStageController:
             Setpoints, m, within stroke and slew (a new array).
         """
         self._frames += 1
-        if self._mode == "open":
+        if self._mode == MODE_OPEN:
             return self._applied.copy()
-        if self._mode == "woofer":
+        if self._mode == MODE_WOOFER:
             request = self._base
             t = self._tweeter_d  # zeros
         else:
             if prex_pistons is None:
-                raise ValueError("prex_pistons (n_telescopes,) m are required in mode 'prex+woofer'")
+                raise ValueError(f"prex_pistons (n_telescopes,) m are required in mode {MODE_PREX_WOOFER!r}")
             if trusted is not None:
                 w = self.gate.update(trusted)
             else:

@@ -34,11 +34,12 @@ from scipy import signal
 from hil_sim.plant import HILPlant, PlantStep
 from hil_sim.recording.recorder import TelemetryRecorder
 from prex_ctrl.config import Config, ControllerConfig
-from prex_ctrl.design.tuning import TuningResult, tune, woofer_loop
+from prex_ctrl.design import TuningResult, tune, woofer_loop
 from prex_ctrl.estimation.pipeline import PrexPipeline
 from prex_ctrl.estimation.spectra import band_mean, coherence
 from prex_ctrl.estimation.subapertures import wind_fit_inputs
-from prex_ctrl.control.two_stage import MODES, TwoStageController
+from prex_ctrl.control.modes import CONTROLLER_MODES
+from prex_ctrl.control.two_stage import TwoStageController
 from prex_ctrl.control.woofer import BaselineToDelayLines
 
 __all__ = [
@@ -239,7 +240,7 @@ def tune_from_open_loop(config: Config, open_result: ClosedLoopResult, prex: boo
 
     The OPD PSD is that of the true OPD at the AO frames after ``settle_s`` (per baseline); with
     ``prex`` the P-REx OPD's PSD and its cross-spectrum with the true OPD enter the exact
-    woofer-input model of :func:`prex_ctrl.design.tuning.woofer_input_psd`.
+    woofer-input model of :func:`prex_ctrl.design.residual_budget.woofer_input_psd`.
     """
     sel = open_result.settled_frames
     rate = config.ao.frame_rate_hz
@@ -346,8 +347,8 @@ def run_closed_loop(
     -------
     ClosedLoopResult
     """
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if mode not in CONTROLLER_MODES:
+        raise ValueError(f"mode must be one of {CONTROLLER_MODES}, got {mode!r}")
     seconds = float(config.simulation.duration_s if seconds is None else seconds)
     if seconds > config.simulation.duration_s + 1e-9:
         raise ValueError(f"seconds={seconds} exceeds simulation.duration_s={config.simulation.duration_s} "

@@ -23,8 +23,8 @@ from typing import Literal
 
 import numpy as np
 
+from prex_ctrl.control.modes import CONTROLLER_MODES
 from prex_ctrl.hil.in_process import (
-    MODES,
     ClosedLoopResult,
     _settle_default,
     chain_latency_s,
@@ -33,7 +33,7 @@ from prex_ctrl.hil.in_process import (
 )
 from prex_ctrl.runtime.node import ControllerNode
 from prex_ctrl.config import Config
-from prex_ctrl.design.tuning import woofer_loop
+from prex_ctrl.design import woofer_loop
 
 Transport = Literal["ipc", "tcp"]
 #: python-can interface and channel that reach another process on this host (no root needed).
@@ -138,8 +138,8 @@ def run_over_links(
     """
     if step_observer is not None:
         raise ValueError("step_observer: the plant runs in another process; record with run_closed_loop")
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if mode not in CONTROLLER_MODES:
+        raise ValueError(f"mode must be one of {CONTROLLER_MODES}, got {mode!r}")
     seconds = float(config.simulation.duration_s if seconds is None else seconds)
     if mode != "open" and woofer_gain is None and open_result is None:
         open_result = run_over_links(config, "open", seconds, seed=seed, settle_s=settle_s,
