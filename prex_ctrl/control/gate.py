@@ -4,7 +4,7 @@ P-REx is only as good as its wind (Perera et al. 2021, sec. 2: a single dominant
 frozen flow). When the estimator cannot vouch for the wind (several strong layers, no
 covariance peak, no estimate for too long, a layer change still being learnt by the Kalman
 filter) the tweeter must leave the correction to the woofer, and come back when the wind is
-good again (issue 4). :class:`TweeterGate` turns a per-frame verdict ``trusted`` into a
+good again. :class:`TweeterGate` turns a per-frame verdict ``trusted`` into a
 weight ``w`` that moves smoothly toward 1 (trusted) or 0 (not trusted).
 
 Ramp (raised cosine, the default): a phase ``s`` in [0, 1] moves linearly toward the target
@@ -26,6 +26,7 @@ from typing import Literal
 
 from prex_ctrl.estimation.wind_fit import QUALITY_OK, WindEstimate
 from prex_ctrl.estimation.wind_kalman import WindState
+from prex_ctrl.validation import integer_at_least, positive_finite
 
 __all__ = [
     "TweeterGate",
@@ -54,16 +55,6 @@ REASON_LAYER_CHANGE = "layer change"
 REASON_UNCERTAIN = "wind uncertain"
 #: Set by :meth:`TweeterGate.update` when the caller decides (``trusted`` given directly).
 REASON_FORCED = "set by caller"
-
-
-def _positive(value: object, name: str, unit: str, *, allow_inf: bool = False) -> float:
-    try:
-        v = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a number > 0 {unit}, got {value!r}") from exc
-    if not (v > 0.0) or (math.isinf(v) and not allow_inf):
-        raise ValueError(f"{name} must be a {'' if allow_inf else 'finite '}number > 0 {unit}, got {value!r}")
-    return v
 
 
 class TweeterGate:
@@ -111,19 +102,15 @@ class TweeterGate:
         max_wind_sigma_m_s: float = 1.0,
         initial_weight: float = 0.0,
     ) -> None:
-        self.fade_time_s = _positive(fade_time_s, "fade_time_s", "s")
-        self.dt_s = _positive(dt_s, "dt_s", "s")
-        self.stale_after_s = _positive(stale_after_s, "stale_after_s", "s", allow_inf=True)
+        self.fade_time_s = positive_finite(fade_time_s, "fade_time_s", "s")
+        self.dt_s = positive_finite(dt_s, "dt_s", "s")
+        self.stale_after_s = positive_finite(stale_after_s, "stale_after_s", "s", allow_inf=True)
         if ramp not in RAMPS:
             raise ValueError(f"ramp must be one of {RAMPS}, got {ramp!r}")
         self.ramp: str = ramp
-        for name, value in (("reconverge_updates", reconverge_updates),
-                            ("max_consecutive_rejected", max_consecutive_rejected)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
-        self.reconverge_updates = int(reconverge_updates)
-        self.max_consecutive_rejected = int(max_consecutive_rejected)
-        self.max_wind_sigma_m_s = _positive(max_wind_sigma_m_s, "max_wind_sigma_m_s", "m/s", allow_inf=True)
+        self.reconverge_updates = integer_at_least(reconverge_updates, "reconverge_updates", 0)
+        self.max_consecutive_rejected = integer_at_least(max_consecutive_rejected, "max_consecutive_rejected", 0)
+        self.max_wind_sigma_m_s = positive_finite(max_wind_sigma_m_s, "max_wind_sigma_m_s", "m/s", allow_inf=True)
         if initial_weight not in (0.0, 1.0):
             raise ValueError(f"initial_weight must be 0.0 or 1.0 (a settled gate), got {initial_weight!r}")
         self._initial = float(initial_weight)

@@ -3,12 +3,12 @@
 The fringe tracker measures the residual OPD of every baseline, averaged over its exposure
 ``1/rate_hz`` and delivered after a latency. The woofer integrates these measurements into
 the slow correction that removes what P-REx accumulates wrongly (below ~1 Hz) and
-everything it cannot see (Perera et al. 2021, MNRAS, P-REx II, sec. 6; the two-stage
-split of issue 4). It works in baseline space (one controller per baseline, all with the
+everything it cannot see (Perera et al. 2021, MNRAS, P-REx II, sec. 6: the two-stage
+split). It works in baseline space (one controller per baseline, all with the
 same law) and its total correction is mapped to delay-line positions by least squares
 (:class:`BaselineToDelayLines`).
 
-Conventions (DESIGN.md): baselines are all pairs ``(i, j), i < j`` of ``n`` telescopes in
+Conventions (``docs/conventions.md``): baselines are all pairs ``(i, j), i < j`` of ``n`` telescopes in
 order; ``OPD_ij = P_i - P_j``; a delay line at ``d_i`` removes ``d_i`` from telescope i's
 path, so the residual of baseline ij is ``(P_i - d_i) - (P_j - d_j)`` and the delay lines
 correct ``B d`` with the incidence matrix ``B`` (``+1`` at the first telescope, ``-1`` at
@@ -35,7 +35,7 @@ import control
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from prex_ctrl.validation import positive_finite
+from prex_ctrl.validation import integer_at_least, positive_finite
 
 __all__ = ["BaselineToDelayLines", "WooferController", "WOOFER_KINDS"]
 
@@ -44,14 +44,6 @@ WOOFER_KINDS: tuple[str, ...] = ("integrator", "leaky_integrator", "pi")
 
 #: Leak per FT sample of ``kind="leaky_integrator"`` when none is given (time constant 100 samples).
 DEFAULT_LEAK = 0.01
-
-
-def _check_int(value: object, name: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or int(value) < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
 
 
 def _last_axis(x: ArrayLike, size: int, name: str, what: str) -> NDArray[np.float64]:
@@ -97,7 +89,7 @@ class BaselineToDelayLines:
     """
 
     def __init__(self, n_telescopes: int, reference: int | None = 0) -> None:
-        n = _check_int(n_telescopes, "n_telescopes", 2)
+        n = integer_at_least(n_telescopes, "n_telescopes", 2)
         if reference is not None:
             if isinstance(reference, bool) or not isinstance(reference, (int, np.integer)) \
                     or not 0 <= int(reference) < n:
@@ -228,7 +220,7 @@ class WooferController:
         self.kind: str = kind
         self.gain = positive_finite(gain, "gain", "(dimensionless)")
         self.rate_hz = positive_finite(rate_hz, "rate_hz", "Hz")
-        self.n_baselines = _check_int(n_baselines, "n_baselines", 1)
+        self.n_baselines = integer_at_least(n_baselines, "n_baselines", 1)
         if kind == "leaky_integrator":
             leak = DEFAULT_LEAK if leak is None else leak
             try:
