@@ -24,6 +24,11 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+# The names ``controller.mode`` and ``controller.wind_fit_runner`` accept are those of the
+# controller's and the runner registry's own lists (re-exported here for the user guide).
+from prex_ctrl.control.modes import CONTROLLER_MODES, MODE_PREX_WOOFER
+from prex_ctrl.estimation.wind_fit_runner import FIT_RUNNERS as WIND_FIT_RUNNERS
+
 DEFAULT_PRESET = "vlti_gravity"
 #: Shack-Hartmann slope models of the plant (``wfs.model``).
 WFS_MODELS = ("geometric", "diffractive")
@@ -369,14 +374,6 @@ class FringeTrackerConfig:
     noise_rms_m: float | None = _non_negative(default=None)
 
 
-#: Controller modes (``controller.mode``).
-CONTROLLER_MODES = ("open", "woofer", "prex+woofer")
-
-#: Where the controller node fits the wind (``controller.wind_fit_runner``;
-#: :data:`prex_ctrl.estimation.wind_fit_runner.FIT_RUNNERS`).
-WIND_FIT_RUNNERS = ("process", "inline")
-
-
 @dataclass(frozen=True)
 class ControllerConfig:
     """The production controller's settings (``prex run``; ``prex hil`` and ``prex tune`` tune their own).
@@ -405,7 +402,7 @@ class ControllerConfig:
         offline tools always fit inline.
     """
 
-    mode: str = "prex+woofer"
+    mode: str = MODE_PREX_WOOFER
     woofer_gain: float = _bounded(0.0, 2.0, low_open=True, default=0.3)
     crossover_hz: float = _non_negative(default=0.0)
     wind_window_s: float = _bounded(0.1, 60.0, default=2.0)
@@ -424,7 +421,10 @@ class ControllerConfig:
                               f"({self.wind_every_s} s), got {self.wind_fit_delay_s} s")
 
 
-#: Piston-actuator backends known to the driver registry (``links.actuator``).
+#: Piston-actuator backends (``links.actuator``): ``drivers.actuators.BACKEND_NAMES``, which
+#: the controller core may not import (docs/conventions.md), so the names are declared here
+#: to refuse a bad key at load time; tests/test_registry_names.py holds them equal, and
+#: ``open_actuator`` checks the name again against its registry when the backend is opened.
 ACTUATOR_BACKENDS = ("virtual", "can", "zmq")
 
 

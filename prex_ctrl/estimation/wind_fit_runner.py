@@ -41,6 +41,7 @@ import multiprocessing
 import os
 import signal
 import time
+from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from multiprocessing.shared_memory import SharedMemory
@@ -54,10 +55,6 @@ from prex_ctrl.estimation.wind_fit import WindEstimate, estimate_wind
 
 __all__ = ["FIT_RUNNERS", "FitResult", "InlineFitRunner", "ProcessFitRunner", "WindFitTask", "fit_ring_window",
            "make_fit_runner", "warm_up_slopes"]
-
-#: Runner names (``controller.wind_fit_runner``).
-FIT_RUNNERS = ("inline", "process")
-
 
 @dataclass(frozen=True)
 class WindFitTask:
@@ -429,10 +426,20 @@ class ProcessFitRunner:
         self.close()
 
 
+#: Runner name (its class's ``kind``) -> factory ``(task, **options)``; the inline runner
+#: takes no options (it has no worker to configure).
+_RUNNERS: dict[str, Callable[..., InlineFitRunner | ProcessFitRunner]] = {
+    ProcessFitRunner.kind: ProcessFitRunner,
+    InlineFitRunner.kind: lambda task, **_options: InlineFitRunner(task),
+}
+#: Runner names (``controller.wind_fit_runner``), the default first.
+FIT_RUNNERS: tuple[str, ...] = tuple(_RUNNERS)
+
+
 def make_fit_runner(kind: str, task: WindFitTask, **options) -> InlineFitRunner | ProcessFitRunner:
     """The runner called ``kind`` (:data:`FIT_RUNNERS`)."""
-    if kind == "inline":
-        return InlineFitRunner(task)
-    if kind == "process":
-        return ProcessFitRunner(task, **options)
-    raise ValueError(f"wind fit runner: expected one of {', '.join(FIT_RUNNERS)}, got {kind!r}")
+    try:
+        factory = _RUNNERS[kind]
+    except (KeyError, TypeError):
+        raise ValueError(f"wind fit runner: expected one of {', '.join(FIT_RUNNERS)}, got {kind!r}") from None
+    return factory(task, **options)
