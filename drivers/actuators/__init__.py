@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from drivers.actuators.base import ActuatorBackend
 
-__all__ = ["BACKENDS", "open_actuator"]
+__all__ = ["BACKENDS", "BACKEND_NAMES", "open_actuator"]
 
 #: Backend name -> (module, class name).
 BACKENDS: dict[str, tuple[str, str]] = {
@@ -21,6 +21,8 @@ BACKENDS: dict[str, tuple[str, str]] = {
     "can": ("drivers.actuators.can_backend", "CanActuator"),
     "zmq": ("drivers.actuators.zmq_backend", "ZmqActuator"),
 }
+#: The backend names ``open_actuator`` accepts (``links.actuator``), in registry order.
+BACKEND_NAMES: tuple[str, ...] = tuple(BACKENDS)
 
 
 def open_actuator(name: str, **options: Any) -> ActuatorBackend:
@@ -29,7 +31,7 @@ def open_actuator(name: str, **options: Any) -> ActuatorBackend:
     Parameters
     ----------
     name : str
-        A key of `BACKENDS`: ``"virtual"``, ``"can"`` or ``"zmq"``.
+        One of :data:`BACKEND_NAMES` (the keys of :data:`BACKENDS`).
     **options
         Keyword arguments of the backend's constructor (``lines``, ``stroke_m``,
         ``max_step_m``, ... and the backend's own, e.g. ``interface`` and ``channel`` for
@@ -47,7 +49,7 @@ def open_actuator(name: str, **options: Any) -> ActuatorBackend:
     try:
         module_name, class_name = BACKENDS[name]
     except (KeyError, TypeError):
-        known = ", ".join(repr(k) for k in BACKENDS)
+        known = ", ".join(repr(k) for k in BACKEND_NAMES)
         raise ValueError(f"unknown actuator backend {name!r}; known backends: {known}") from None
     cls = getattr(importlib.import_module(module_name), class_name)
     return cls(**options)

@@ -1,0 +1,16 @@
+"""Names the configuration accepts are those of the registries that implement them."""
+
+from drivers.actuators import BACKEND_NAMES, BACKENDS
+from prex_ctrl import config
+from prex_ctrl.control.modes import CONTROLLER_MODES
+from prex_ctrl.estimation.wind_fit_runner import FIT_RUNNERS
+
+
+def test_config_accepts_exactly_the_registered_actuator_backends():
+    # The controller core may not import drivers, so the config declares the names itself.
+    assert config.ACTUATOR_BACKENDS == BACKEND_NAMES == tuple(BACKENDS)
+
+
+def test_config_checks_modes_and_runners_against_their_registries():
+    assert config.CONTROLLER_MODES is CONTROLLER_MODES
+    assert config.WIND_FIT_RUNNERS is FIT_RUNNERS
