@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from prex_ctrl.control.modes import MODE_OPEN
 from prex_ctrl.config import load_config
 
 #: How plant and controller meet (``--links``).
@@ -126,7 +127,7 @@ def _runner(links: str, actuator: str, record_dir: Path | None):
         transport = {"transport": links, "actuator": actuator}
 
     def one_mode(config, mode, *args, step_observer=None, **kwargs):
-        record = str(record_dir) if (record_dir is not None and mode == "open") else None
+        record = str(record_dir) if (record_dir is not None and mode == MODE_OPEN) else None
         return run(config, mode, *args, record_dir=record, **transport, **kwargs)
 
     return one_mode

@@ -8,6 +8,7 @@ import signal
 import sys
 import time
 
+from prex_ctrl.control.modes import CONTROLLER_MODES
 from prex_ctrl.config import load_config
 
 
@@ -31,7 +32,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--config", required=True, help="preset name or TOML file with [links] and [controller]")
     parser.add_argument("--seconds", type=float, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
-    parser.add_argument("--mode", choices=("open", "woofer", "prex+woofer"), default=None,
+    parser.add_argument("--mode", choices=CONTROLLER_MODES, default=None,
                         help="overrides controller.mode")
     parser.add_argument("--json", action="store_true", help="print the final status as one JSON object")
     parser.set_defaults(run=run)

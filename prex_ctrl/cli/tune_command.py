@@ -26,13 +26,14 @@ from pathlib import Path
 
 import numpy as np
 
+from prex_ctrl.control.modes import MODE_OPEN, MODE_PREX_WOOFER, MODE_WOOFER
 from prex_ctrl.cli.wind_command import json_safe
 from prex_ctrl.config import Config, load_config
 
 __all__ = ["OpenLoopSpectra", "format_designs", "register", "run", "tune_designs"]
 
 #: The two designs, as named by ``prex hil``.
-DESIGNS = ("woofer", "prex+woofer")
+DESIGNS = (MODE_WOOFER, MODE_PREX_WOOFER)
 
 
 @dataclass
@@ -102,7 +103,7 @@ def register(commands: argparse._SubParsersAction) -> None:
 def _plant_spectra(config: Config, seconds: float, seed: int | None, progress) -> OpenLoopSpectra:
     from prex_ctrl.hil.in_process import run_closed_loop
 
-    return run_closed_loop(config, "open", seconds, seed=seed, progress=progress)
+    return run_closed_loop(config, MODE_OPEN, seconds, seed=seed, progress=progress)
 
 
 def _telemetry_spectra(files: list[str], progress) -> OpenLoopSpectra:
@@ -126,7 +127,7 @@ def tune_designs(config: Config, spectra, noise_rms_m: float) -> dict:
     """Both designs on the same spectra: ``{"woofer": TuningResult, "prex+woofer": TuningResult}``."""
     from prex_ctrl.hil.in_process import tune_from_open_loop
 
-    return {mode: tune_from_open_loop(config, spectra, mode == "prex+woofer", noise_rms_m) for mode in DESIGNS}
+    return {mode: tune_from_open_loop(config, spectra, mode == MODE_PREX_WOOFER, noise_rms_m) for mode in DESIGNS}
 
 
 def designs_dict(designs: dict, baselines: list[str]) -> dict:
@@ -136,7 +137,7 @@ def designs_dict(designs: dict, baselines: list[str]) -> dict:
         rms = np.broadcast_to(np.asarray(t.predicted_rms_m, dtype=float), (len(baselines),))
         out[mode] = {
             "gain": t.gain,
-            "crossover_hz": None if mode == "woofer" or t.crossover_hz is None else t.crossover_hz,
+            "crossover_hz": None if mode == MODE_WOOFER or t.crossover_hz is None else t.crossover_hz,
             "gain_margin": t.gain_margin,
             "phase_margin_deg": t.phase_margin_deg,
             "rejection_bandwidth_hz": t.loop.rejection_bandwidth_hz,
@@ -181,7 +182,7 @@ def write_figures(designs: dict, spectra, config: Config, noise_rms_m: float, di
     for mode, t in designs.items():
         slug = mode.replace("+", "_")
         woofer_input = px.mean(axis=0)
-        if mode == "prex+woofer":  # what the woofer sees: the OPD less the high-passed P-REx
+        if mode == MODE_PREX_WOOFER:  # what the woofer sees: the OPD less the high-passed P-REx
             woofer_input = woofer_input_psd(f, px.mean(axis=0), pe.mean(axis=0), float(t.crossover_hz or 0.0),
                                             config.ao.frame_rate_hz)
         paths.append(plot_bode(t.loop, out / f"bode_{slug}.png"))

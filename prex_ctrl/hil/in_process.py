@@ -38,7 +38,7 @@ from prex_ctrl.design import TuningResult, tune, woofer_loop
 from prex_ctrl.estimation.pipeline import PrexPipeline
 from prex_ctrl.estimation.spectra import band_mean, coherence
 from prex_ctrl.estimation.subapertures import wind_fit_inputs
-from prex_ctrl.control.modes import CONTROLLER_MODES
+from prex_ctrl.control.modes import CONTROLLER_MODES, MODE_OPEN, MODE_PREX_WOOFER, MODE_WOOFER
 from prex_ctrl.control.two_stage import TwoStageController
 from prex_ctrl.control.woofer import BaselineToDelayLines
 
@@ -270,12 +270,12 @@ def resolve_settings(config: Config, mode: str, woofer_gain: float | None, cross
     a given gain with a None crossover takes :data:`DEFAULT_CROSSOVER_HZ`.
     """
     tuning = None
-    if mode != "open" and woofer_gain is None:
+    if mode != MODE_OPEN and woofer_gain is None:
         if open_result is None:
             raise ValueError("tuning the woofer needs the open-loop run of the same seed (open_result)")
-        tuning = tune_from_open_loop(config, open_result, mode == "prex+woofer", ft_noise_rms_m(config, seed))
+        tuning = tune_from_open_loop(config, open_result, mode == MODE_PREX_WOOFER, ft_noise_rms_m(config, seed))
         woofer_gain = tuning.gain
-        if mode == "prex+woofer" and crossover_hz is None:
+        if mode == MODE_PREX_WOOFER and crossover_hz is None:
             crossover_hz = float(tuning.crossover_hz)
     if woofer_gain is None:
         woofer_gain = 0.1  # unused in "open"
@@ -292,7 +292,7 @@ def residual_statistics(tick_time_s: np.ndarray, residual_opd_m: np.ndarray, set
     mean is arbitrary.
     """
     r = residual_opd_m[tick_time_s >= settle_s]
-    if mode == "open":
+    if mode == MODE_OPEN:
         r = r - r.mean(axis=0)
     return np.sqrt(np.mean(r**2, axis=0)), np.mean(np.abs(r) < LAMBDA_K_M / 4.0, axis=0)
 
@@ -355,12 +355,12 @@ def run_closed_loop(
                          "(load the config with a longer duration)")
     controller_options = dict(controller_options or {})
     fade = float(controller_options.get("fade_time_s", 0.5))
-    if mode != "open" and woofer_gain is None and open_result is None:
-        open_result = run_closed_loop(config, "open", seconds, settle_s=settle_s, seed=seed,
+    if mode != MODE_OPEN and woofer_gain is None and open_result is None:
+        open_result = run_closed_loop(config, MODE_OPEN, seconds, settle_s=settle_s, seed=seed,
                                       pipeline_options=pipeline_options)
     woofer_gain, crossover_hz, tuning = resolve_settings(config, mode, woofer_gain, crossover_hz,
                                                          open_result, seed)
-    commanded_crossover = crossover_hz if mode == "prex+woofer" else math.nan
+    commanded_crossover = crossover_hz if mode == MODE_PREX_WOOFER else math.nan
 
     plant = HILPlant(config, seed=seed)
     recorder = None if record_dir is None else TelemetryRecorder(plant)
@@ -387,7 +387,7 @@ def run_closed_loop(
     ft_t: list[float] = []
     ft_m: list[np.ndarray] = []
     incidence = _incidence(plant)
-    prex_on = mode == "prex+woofer"
+    prex_on = mode == MODE_PREX_WOOFER
     setpoints = None
     n_frames = 0
     ticks_per_s = int(round(config.simulation.clock_rate_hz))
@@ -481,18 +481,18 @@ def compare_modes(config: Config, seconds: float | None = None, *, seed: int | N
     def prog(mode):
         return None if progress is None else (lambda t: progress(mode, t))
 
-    open_r = run(config, "open", seconds, seed=seed, progress=prog("open"),
+    open_r = run(config, MODE_OPEN, seconds, seed=seed, progress=prog(MODE_OPEN),
                  step_observer=open_step_observer, **options)
     out = [open_r]
-    out.append(run(config, "woofer", seconds, seed=seed, open_result=open_r,
-                   progress=prog("woofer"), **options))
+    out.append(run(config, MODE_WOOFER, seconds, seed=seed, open_result=open_r,
+                   progress=prog(MODE_WOOFER), **options))
     # With the tweeter faded out the woofer falls back to the FT-only design.
     prex_options = dict(options)
     prex_options["controller_options"] = {
         "woofer_gain_alone": out[-1].woofer_gain, **(options.get("controller_options") or {}),
     }
-    out.append(run(config, "prex+woofer", seconds, seed=seed, open_result=open_r,
-                   progress=prog("prex+woofer"), **prex_options))
+    out.append(run(config, MODE_PREX_WOOFER, seconds, seed=seed, open_result=open_r,
+                   progress=prog(MODE_PREX_WOOFER), **prex_options))
     return out
 
 
@@ -510,7 +510,7 @@ def format_table(results: list[ClosedLoopResult]) -> str:
         for r in results))
     notes = []
     for r in results:
-        if r.mode == "open":
+        if r.mode == MODE_OPEN:
             notes.append("open: delay lines held (rms about the mean)")
         else:
             xo = "" if math.isnan(r.crossover_hz) else f", crossover {r.crossover_hz:.3g} Hz"

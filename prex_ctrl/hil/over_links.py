@@ -23,7 +23,7 @@ from typing import Literal
 
 import numpy as np
 
-from prex_ctrl.control.modes import CONTROLLER_MODES
+from prex_ctrl.control.modes import CONTROLLER_MODES, MODE_OPEN, MODE_PREX_WOOFER
 from prex_ctrl.hil.in_process import (
     ClosedLoopResult,
     _settle_default,
@@ -141,8 +141,8 @@ def run_over_links(
     if mode not in CONTROLLER_MODES:
         raise ValueError(f"mode must be one of {CONTROLLER_MODES}, got {mode!r}")
     seconds = float(config.simulation.duration_s if seconds is None else seconds)
-    if mode != "open" and woofer_gain is None and open_result is None:
-        open_result = run_over_links(config, "open", seconds, seed=seed, settle_s=settle_s,
+    if mode != MODE_OPEN and woofer_gain is None and open_result is None:
+        open_result = run_over_links(config, MODE_OPEN, seconds, seed=seed, settle_s=settle_s,
                                      pipeline_options=pipeline_options, transport=transport,
                                      actuator=actuator, pacing=pacing, plant_options=plant_options)
     woofer_gain, crossover_hz, tuning = resolve_settings(config, mode, woofer_gain, crossover_hz, open_result, seed)
@@ -210,7 +210,7 @@ def run_over_links(
                          "late_frames": truth.late_frames}
     return ClosedLoopResult(
         mode=mode, baselines=[b.name for b in geometry.baselines], rms_m=rms, within_quarter_wave=within,
-        woofer_gain=float(woofer_gain), crossover_hz=float(crossover_hz if mode == "prex+woofer" else np.nan),
+        woofer_gain=float(woofer_gain), crossover_hz=float(crossover_hz if mode == MODE_PREX_WOOFER else np.nan),
         margins=(loop.gain_margin, loop.phase_margin_deg), settle_s=settle, seconds=seconds,
         tick_time_s=truth.tick_time_s, residual_opd_m=truth.residual_opd_m, true_opd_m=truth.true_opd_m,
         setpoints_m=setpoints, frame_time_s=truth.frame_time_s, prex_opd_m=pistons @ incidence.T,

@@ -33,6 +33,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from prex_ctrl.control.modes import MODE_OPEN, MODE_PREX_WOOFER, MODE_WOOFER
 from prex_ctrl.reporting import replay_plots as rp
 from prex_ctrl.reporting.loop_plots import plot_bode, plot_rejection
 
@@ -43,7 +44,7 @@ if TYPE_CHECKING:  # the report only reads these
 
 __all__ = ["write_hil_report", "setting_summary"]
 
-_MODE_COLOURS = {"open": "0.2", "woofer": "C1", "prex+woofer": "C2"}
+_MODE_COLOURS = {MODE_OPEN: "0.2", MODE_WOOFER: "C1", MODE_PREX_WOOFER: "C2"}
 
 
 def _json_ready(value: Any) -> Any:
@@ -68,7 +69,7 @@ def _shown_baselines(n: int) -> list[int]:
 
 def _by_mode(results: Sequence[ClosedLoopResult]) -> dict[str, ClosedLoopResult]:
     modes = {r.mode: r for r in results}
-    if "open" not in modes:
+    if MODE_OPEN not in modes:
         raise ValueError(f"results: expected an 'open' run among the modes, got {sorted(modes)}")
     return modes
 
@@ -97,9 +98,9 @@ def plot_residual_time_series(results: Sequence[ClosedLoopResult], path: str | P
             sel = r.tick_time_s >= r.settle_s
             y = r.residual_opd_m[:, b]
             label = f"{r.mode}: {r.rms_m[b] * 1e9:.0f} nm rms"
-            if r.mode == "open":
+            if r.mode == MODE_OPEN:
                 ax_open.plot(r.tick_time_s, (y - y[sel].mean()) * 1e6, lw=0.8,
-                             color=_MODE_COLOURS["open"], label=label)
+                             color=_MODE_COLOURS[MODE_OPEN], label=label)
             else:
                 ax_closed.plot(r.tick_time_s[sel], y[sel] * 1e9, lw=0.8,
                                color=_MODE_COLOURS.get(r.mode), label=label)
@@ -133,7 +134,7 @@ def plot_residual_psd(results: Sequence[ClosedLoopResult], path: str | PathLike[
             sel = r.tick_time_s >= r.settle_s
             rate = 1.0 / float(np.median(np.diff(r.tick_time_s)))
             f, p = rp.whitened_psd(r.residual_opd_m[sel, b], rate)
-            label = "open-loop OPD" if r.mode == "open" else f"{r.mode} residual"
+            label = "open-loop OPD" if r.mode == MODE_OPEN else f"{r.mode} residual"
             ax.loglog(f, p, lw=0.9, color=_MODE_COLOURS.get(r.mode), label=f"{label}, {r.rms_m[b] * 1e9:.0f} nm rms")
         ax.set_xlabel("frequency (Hz)")
         ax.set_ylabel("PSD (m$^2$/Hz)")
@@ -171,7 +172,7 @@ def setting_summary(results: Sequence[ClosedLoopResult], telescopes: Sequence[st
     """The numbers of one setting: per mode the table, settings, margins, tuning and counters;
     the in-run P-REx statistics; the wind fits of the open-loop run. JSON-ready."""
     modes = _by_mode(results)
-    open_r = modes["open"]
+    open_r = modes[MODE_OPEN]
     out: dict[str, Any] = {"baselines": list(open_r.baselines), "settle_s": open_r.settle_s,
                            "seconds": open_r.seconds, "modes": {}}
     for r in results:
@@ -197,7 +198,7 @@ def setting_summary(results: Sequence[ClosedLoopResult], telescopes: Sequence[st
 def _telescope_names(results: Sequence[ClosedLoopResult], config: Config | None) -> list[str]:
     if config is not None:
         return [t.name for t in config.array.telescopes]
-    history = _by_mode(results)["open"].wind_fits
+    history = _by_mode(results)[MODE_OPEN].wind_fits
     n = len(history[0][1]) if history else 0
     return [f"telescope {i + 1}" for i in range(n)]
 
@@ -252,7 +253,7 @@ def write_hil_report(
             raise ValueError(f"summaries: setting {setting!r} must be a plain folder name")
         results = list(results)
         modes = _by_mode(results)
-        open_r = modes["open"]
+        open_r = modes[MODE_OPEN]
         out = root / setting
         out.mkdir(exist_ok=True)
         recorder = telemetry.get(setting)

@@ -35,6 +35,7 @@ from itertools import combinations
 
 import numpy as np
 
+from prex_ctrl.control.modes import MODE_PREX_WOOFER
 from prex_ctrl.hil.in_process import make_controller, pipeline_settings
 from prex_ctrl.cli.wind_command import json_safe
 from prex_ctrl.config import Config
@@ -291,7 +292,7 @@ class ControllerNode:
         index = frames.frame_counter + self._index_offset
         t = index / self.frame_rate_hz
         out = self.pipeline.on_frames(res, cmd, t)
-        if self.mode == "prex+woofer":
+        if self.mode == MODE_PREX_WOOFER:
             sp = self.controller.on_ao_frame(out.pistons, quality=out.quality, wind_state=out.wind_state, now_s=t)
         else:
             sp = self.controller.on_ao_frame(None)
@@ -312,7 +313,7 @@ class ControllerNode:
         log.frame_counter.append(index)
         log.setpoints_m.append(np.array(sp, dtype=float))
         log.pistons_m.append(np.asarray(out.pistons, dtype=float))
-        log.gate_weight.append(self.controller.gate.weight if self.mode == "prex+woofer" else 0.0)
+        log.gate_weight.append(self.controller.gate.weight if self.mode == MODE_PREX_WOOFER else 0.0)
 
     def run(self, until_counter: int | None = None, duration_s: float | None = None,
             should_stop: Callable[[], bool] | None = None, idle_timeout_s: float | None = None) -> None:
