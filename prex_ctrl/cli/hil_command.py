@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from hil_sim.config import load_plant_config
+from prex_ctrl.control.modes import MODE_OPEN
 
 #: How plant and controller meet (``--links``).
 LINKS = ("ipc", "tcp", "in-process")
@@ -126,7 +127,7 @@ def _runner(links: str, actuator: str, record_dir: Path | None):
         transport = {"transport": links, "actuator": actuator}
 
     def one_mode(config, mode, *args, step_observer=None, **kwargs):
-        record = str(record_dir) if (record_dir is not None and mode == "open") else None
+        record = str(record_dir) if (record_dir is not None and mode == MODE_OPEN) else None
         return run(config, mode, *args, record_dir=record, **transport, **kwargs)
 
     return one_mode

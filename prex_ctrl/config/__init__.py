@@ -29,7 +29,6 @@ from prex_ctrl.config.loader import (
 from prex_ctrl.config.schema import (
     ACTUATOR_BACKENDS,
     CONTROLLER_MODES,
-    WIND_FIT_RUNNERS,
     ActuatorLimitsConfig,
     AOLoopConfig,
     ArrayConfig,
@@ -44,7 +43,7 @@ from prex_ctrl.config.schema import (
 )
 
 __all__ = [
-    "ACTUATOR_BACKENDS", "CONTROLLER_MODES", "DEFAULT_PRESET", "WIND_FIT_RUNNERS",
+    "ACTUATOR_BACKENDS", "CONTROLLER_MODES", "DEFAULT_PRESET",
     "AOLoopConfig", "ActuatorLimitsConfig", "ArrayConfig", "CanBusConfig", "Config", "ConfigError",
     "ControllerConfig", "FringeTrackerConfig", "LinksConfig", "SecurityConfig", "StationConfig",
     "TelescopeConfig", "bounded", "build", "config_from_mapping", "load_config", "load_schema",

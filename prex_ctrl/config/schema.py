@@ -18,20 +18,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from prex_ctrl.config.loader import ConfigError, bounded, non_negative, positive
+from prex_ctrl.control.modes import CONTROLLER_MODES, MODE_PREX_WOOFER
 
 __all__ = ["TelescopeConfig", "AOLoopConfig", "StationConfig", "ArrayConfig", "FringeTrackerConfig",
            "ControllerConfig", "SecurityConfig", "CanBusConfig", "LinksConfig",
-           "ActuatorLimitsConfig", "Config", "CONTROLLER_MODES", "WIND_FIT_RUNNERS",
-           "ACTUATOR_BACKENDS"]
+           "ActuatorLimitsConfig", "Config", "CONTROLLER_MODES", "ACTUATOR_BACKENDS"]
 
-#: Controller modes (``controller.mode``).
-CONTROLLER_MODES = ("open", "woofer", "prex+woofer")
-
-#: Where the controller node fits the wind (``controller.wind_fit_runner``;
-#: :data:`prex_ctrl.estimation.wind_fit_runner.FIT_RUNNERS`).
-WIND_FIT_RUNNERS = ("process", "inline")
-
-#: Piston-actuator backends known to the driver registry (``links.actuator``).
+#: Piston-actuator backends of the driver registry (``links.actuator``), declared here because
+#: the controller core may not import ``drivers`` and a bad name must be refused at load time;
+#: ``tests/test_registry_names.py`` holds them equal to ``drivers.actuators.BACKEND_NAMES``, and
+#: ``open_actuator`` checks the name again against its registry.
 ACTUATOR_BACKENDS = ("virtual", "can", "zmq")
 
 
@@ -167,7 +163,7 @@ class ControllerConfig:
         offline tools always fit inline.
     """
 
-    mode: str = "prex+woofer"
+    mode: str = MODE_PREX_WOOFER
     woofer_gain: float = bounded(0.0, 2.0, low_open=True, default=0.3)
     crossover_hz: float = non_negative(default=0.0)
     wind_window_s: float = bounded(0.1, 60.0, default=2.0)
@@ -178,8 +174,11 @@ class ControllerConfig:
     def check(self, path: str) -> None:
         if self.mode not in CONTROLLER_MODES:
             raise ConfigError(f"{path}.mode: expected one of {', '.join(CONTROLLER_MODES)}, got {self.mode!r}")
-        if self.wind_fit_runner not in WIND_FIT_RUNNERS:
-            raise ConfigError(f"{path}.wind_fit_runner: expected one of {', '.join(WIND_FIT_RUNNERS)}, "
+        # The runner registry itself (its module loads the estimator, so only when checking).
+        from prex_ctrl.estimation.wind_fit_runner import FIT_RUNNERS
+
+        if self.wind_fit_runner not in FIT_RUNNERS:
+            raise ConfigError(f"{path}.wind_fit_runner: expected one of {', '.join(FIT_RUNNERS)}, "
                               f"got {self.wind_fit_runner!r}")
         if not self.wind_fit_delay_s < self.wind_every_s:
             raise ConfigError(f"{path}.wind_fit_delay_s: must be shorter than wind_every_s "

@@ -23,8 +23,8 @@ from typing import Literal
 
 import numpy as np
 
+from prex_ctrl.control.modes import CONTROLLER_MODES, MODE_OPEN, MODE_PREX_WOOFER
 from prex_ctrl.hil.in_process import (
-    MODES,
     ClosedLoopResult,
     _settle_default,
     chain_latency_s,
@@ -33,7 +33,7 @@ from prex_ctrl.hil.in_process import (
 )
 from prex_ctrl.runtime.node import ControllerNode
 from hil_sim.config import PlantConfig
-from prex_ctrl.design.tuning import woofer_loop
+from prex_ctrl.design import woofer_loop
 
 Transport = Literal["ipc", "tcp"]
 #: python-can interface and channel that reach another process on this host (no root needed).
@@ -138,11 +138,11 @@ def run_over_links(
     """
     if step_observer is not None:
         raise ValueError("step_observer: the plant runs in another process; record with run_closed_loop")
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if mode not in CONTROLLER_MODES:
+        raise ValueError(f"mode must be one of {CONTROLLER_MODES}, got {mode!r}")
     seconds = float(config.simulation.duration_s if seconds is None else seconds)
-    if mode != "open" and woofer_gain is None and open_result is None:
-        open_result = run_over_links(config, "open", seconds, seed=seed, settle_s=settle_s,
+    if mode != MODE_OPEN and woofer_gain is None and open_result is None:
+        open_result = run_over_links(config, MODE_OPEN, seconds, seed=seed, settle_s=settle_s,
                                      pipeline_options=pipeline_options, transport=transport,
                                      actuator=actuator, pacing=pacing, plant_options=plant_options)
     woofer_gain, crossover_hz, tuning = resolve_settings(config, mode, woofer_gain, crossover_hz, open_result, seed)
@@ -210,7 +210,7 @@ def run_over_links(
                          "late_frames": truth.late_frames}
     return ClosedLoopResult(
         mode=mode, baselines=[b.name for b in geometry.baselines], rms_m=rms, within_quarter_wave=within,
-        woofer_gain=float(woofer_gain), crossover_hz=float(crossover_hz if mode == "prex+woofer" else np.nan),
+        woofer_gain=float(woofer_gain), crossover_hz=float(crossover_hz if mode == MODE_PREX_WOOFER else np.nan),
         margins=(loop.gain_margin, loop.phase_margin_deg), settle_s=settle, seconds=seconds,
         tick_time_s=truth.tick_time_s, residual_opd_m=truth.residual_opd_m, true_opd_m=truth.true_opd_m,
         setpoints_m=setpoints, frame_time_s=truth.frame_time_s, prex_opd_m=pistons @ incidence.T,

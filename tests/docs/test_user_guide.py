@@ -41,6 +41,7 @@ import pytest
 
 from hil_sim import config as plant_config_module
 from prex_ctrl import config as config_module
+from prex_ctrl.estimation.wind_fit_runner import FIT_RUNNERS
 from prex_ctrl.config import ConfigError
 from hil_sim.config import load_plant_config
 
@@ -52,7 +53,7 @@ CHOICES = {
     "wfs.model": plant_config_module.WFS_MODELS,
     "dm.layout": ("fried", "rings"),  # checked in DeformableMirrorConfig.check
     "controller.mode": config_module.CONTROLLER_MODES,
-    "controller.wind_fit_runner": config_module.WIND_FIT_RUNNERS,
+    "controller.wind_fit_runner": FIT_RUNNERS,
     "links.actuator": config_module.ACTUATOR_BACKENDS,
 }
 #: Unit of a key by the end of its name (config.py: "the unit in the key's name"); longest first.
