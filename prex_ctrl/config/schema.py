@@ -339,8 +339,8 @@ class ActuatorLimitsConfig:
     Attributes
     ----------
     stroke_m : float
-        Total accepted stroke of the OPD setpoint, m (commands are clipped to +-stroke_m / 2
-        about the centre).
+        Accepted half-range of the OPD setpoint about the centre, m: setpoints are clipped to
+        centre +- stroke_m.
     slew_rate_m_s : float
         Largest accepted rate of change of the setpoint, m/s (per command period:
         slew_rate_m_s / frame rate).
