@@ -29,10 +29,10 @@ from hil_sim.plant import HILPlant
 from prex_ctrl.hil.in_process import (
     compare_modes,
     format_table,
-    make_controller,
-    make_pipeline,
+    plant_geometry,
     run_closed_loop,
 )
+from prex_ctrl.runtime.assembly import make_controller, make_pipeline
 from prex_ctrl.config import load_config
 
 
@@ -47,7 +47,7 @@ def step_timing(frames: int) -> None:
             cmd.append(np.stack([f.commands for f in step.ao_frames]))
     res, cmd = np.array(res), np.array(cmd)
     n_rec = res.shape[0]
-    pipe = make_pipeline(plant)
+    pipe = make_pipeline(plant.config, plant_geometry(plant))
     ctrl = make_controller(cfg, "prex+woofer", 0.1, 0.0)
     dt = 1.0 / cfg.ao.frame_rate_hz
     rng = np.random.default_rng(0)

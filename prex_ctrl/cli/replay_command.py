@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from prex_ctrl.cli.wind_command import json_safe
+from prex_ctrl.runtime.status import json_safe
 
 __all__ = ["ReplayResult", "compare_replay", "check_matching", "register", "replay", "run"]
 
@@ -197,7 +197,7 @@ def replay(
     -------
     ReplayResult
     """
-    from prex_ctrl.hil.in_process import pipeline_settings
+    from prex_ctrl.runtime.assembly import pipeline_settings
     from prex_ctrl.config import ControllerConfig
     from prex_ctrl.estimation.pipeline import PrexPipeline  # filterpy and scipy.stats: ~1 s, only when replaying
     from prex_ctrl.estimation.subapertures import wind_fit_inputs

@@ -47,7 +47,7 @@ def _summary(status: dict) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from prex_ctrl.runtime.node import ControllerNode
-    from prex_ctrl.cli.wind_command import json_safe
+    from prex_ctrl.runtime.status import json_safe
 
     overrides = {} if args.mode is None else {"controller.mode": args.mode}
     config = load_config(args.config, overrides=overrides)

@@ -27,7 +27,8 @@ from typing import Any
 
 from prex_ctrl.reporting.aot_estimates import write_estimate_aot
 from prex_ctrl.estimation.site_wind import site_comparison
-from prex_ctrl.cli.wind_command import json_safe, pol_slopes_of
+from prex_ctrl.cli.wind_command import pol_slopes_of
+from prex_ctrl.runtime.status import json_safe
 
 #: Columns of the CSV, in order.
 COLUMNS = (

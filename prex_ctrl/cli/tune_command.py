@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from prex_ctrl.cli.wind_command import json_safe
+from prex_ctrl.runtime.status import json_safe
 from prex_ctrl.config import Config, load_config
 
 __all__ = ["OpenLoopSpectra", "format_designs", "register", "run", "tune_designs"]

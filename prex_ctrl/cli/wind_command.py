@@ -6,13 +6,13 @@ import argparse
 import json
 import math
 import sys
-from typing import Any
 
 import numpy as np
 
 from prex_ctrl.estimation.pol import pol_slopes_batch
 from prex_ctrl.estimation.subapertures import wind_fit_inputs
 from prex_ctrl.estimation.wind_fit import WindEstimate, estimate_wind
+from prex_ctrl.runtime.status import json_safe
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -55,21 +55,6 @@ def pol_slopes_of(record) -> np.ndarray:
         record.residual_slopes, record.dm_commands, record.interaction_matrix,
         record.subap_mask, record.loop_delay_frames,
     )
-
-
-def json_safe(value: Any) -> Any:
-    """NaN and inf become null (JSON has no such numbers); numpy scalars and arrays become Python."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, np.ndarray):
-        return json_safe(value.tolist())
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    if isinstance(value, np.generic):
-        return json_safe(value.item())
-    return value
 
 
 def wind_json(estimate: WindEstimate, file: str) -> str:

@@ -29,13 +29,15 @@ produce would otherwise be integrated for ever without being applied.
 from __future__ import annotations
 
 from itertools import combinations
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
-import control
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from prex_ctrl.validation import positive_finite
+
+if TYPE_CHECKING:  # python-control imports matplotlib: only the loop model needs it, not the real-time loop
+    import control
 
 __all__ = ["BaselineToDelayLines", "WooferController", "WOOFER_KINDS"]
 
@@ -369,6 +371,8 @@ class WooferController:
         From the measured residual OPD (input ``"residual_opd"``) to the correction (output
         ``"correction"``), for one baseline; see the class docstring for :math:`C(z)`.
         """
+        import control
+
         g = self.gain
         if self.kind == "integrator":
             num, den = [g, 0.0], [1.0, -1.0]

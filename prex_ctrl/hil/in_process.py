@@ -33,13 +33,13 @@ from scipy import signal
 
 from hil_sim.plant import HILPlant, PlantStep
 from hil_sim.recording.recorder import TelemetryRecorder
-from prex_ctrl.config import Config, ControllerConfig
+from prex_ctrl.config import Config
 from prex_ctrl.design.tuning import TuningResult, tune, woofer_loop
 from prex_ctrl.estimation.pipeline import PrexPipeline
 from prex_ctrl.estimation.spectra import band_mean, coherence
-from prex_ctrl.estimation.subapertures import wind_fit_inputs
-from prex_ctrl.control.two_stage import MODES, TwoStageController
+from prex_ctrl.control.two_stage import MODES
 from prex_ctrl.control.woofer import BaselineToDelayLines
+from prex_ctrl.runtime.assembly import AOGeometry, make_controller, make_pipeline
 
 __all__ = [
     "ClosedLoopResult",
@@ -47,8 +47,7 @@ __all__ = [
     "chain_latency_s",
     "compare_modes",
     "format_table",
-    "make_controller",
-    "make_pipeline",
+    "plant_geometry",
     "run_closed_loop",
     "tune_from_open_loop",
 ]
@@ -173,38 +172,17 @@ def chain_latency_s(config: Config) -> float:
     return config.fringe_tracker.latency_s + config.delay_line.latency_s + 1.0 / config.ao.frame_rate_hz
 
 
-def pipeline_settings(ctl: ControllerConfig) -> dict:
-    """The :class:`PrexPipeline` options a ``controller`` config section fixes for every run.
+def plant_geometry(plant: HILPlant) -> AOGeometry:
+    """The plant's AO geometry, as the RTC's static data would give it to the controller node.
 
-    Window, fit interval and the fit's delay: the in-process loop, the controller node and
-    ``prex replay`` (on the section's defaults) take them from here, so a lock-stepped HIL run
-    is the in-process run whichever runner fits, and a replay is the run it replays.
-    """
-    return {"wind_window_s": ctl.wind_window_s, "wind_every_s": ctl.wind_every_s,
-            "fit_delay_s": ctl.wind_fit_delay_s}
-
-
-def make_pipeline(plant: HILPlant, **options) -> PrexPipeline:
-    """The streaming P-REx for the plant's telescopes (subapertures at their lit-area centroids).
-
-    ``options`` override :func:`pipeline_settings`; the fit runs inline.
+    Build the controller's pipeline with :func:`prex_ctrl.runtime.assembly.make_pipeline`
+    on it, as the node does on the static data.
     """
     cfg = plant.config
-    options = {**pipeline_settings(cfg.controller), **options}
-    options["wind_options"] = {**wind_fit_inputs(plant.subap_mask, cfg.telescope.diameter_m,
-                                                 cfg.telescope.central_obstruction_m),
-                               **options.get("wind_options", {})}
-    return PrexPipeline(len(plant.telescopes), plant.interaction_matrix, plant.subap_mask,
-                        cfg.ao.loop_delay_frames, cfg.ao.frame_rate_hz, plant.pupil.pitch_m, **options)
-
-
-def make_controller(config: Config, mode: str, woofer_gain: float, crossover_hz: float,
-                    **options) -> TwoStageController:
-    """The two-stage controller for the delay lines (stroke and slew: ``config.actuator_limits``)."""
-    return TwoStageController(
-        n_telescopes=len(config.array.telescopes), ao_rate_hz=config.ao.frame_rate_hz,
-        ft_rate_hz=config.fringe_tracker.rate_hz, woofer_gain=woofer_gain, crossover_hz=crossover_hz,
-        stroke_m=config.actuator_limits.stroke_m, slew_m_s=config.actuator_limits.slew_rate_m_s, mode=mode, **options)
+    return AOGeometry(interaction_matrix=plant.interaction_matrix, subap_mask=plant.subap_mask,
+                      subap_pitch_m=plant.pupil.pitch_m, loop_delay_frames=cfg.ao.loop_delay_frames,
+                      frame_rate_hz=cfg.ao.frame_rate_hz, diameter_m=cfg.telescope.diameter_m,
+                      central_obstruction_m=cfg.telescope.central_obstruction_m)
 
 
 def _settle_default(pipeline: PrexPipeline, fade_time_s: float) -> float:
@@ -363,7 +341,7 @@ def run_closed_loop(
 
     plant = HILPlant(config, seed=seed)
     recorder = None if record_dir is None else TelemetryRecorder(plant)
-    pipeline = make_pipeline(plant, **(pipeline_options or {}))
+    pipeline = make_pipeline(config, plant_geometry(plant), **(pipeline_options or {}))
     ctrl = make_controller(config, mode, woofer_gain, crossover_hz, **controller_options)
     loop = woofer_loop("integrator", woofer_gain, config.fringe_tracker.rate_hz, chain_latency_s(config))
     settle = _settle_default(pipeline, fade) if settle_s is None else float(settle_s)

@@ -20,43 +20,34 @@ Policy, per event:
 - on close the actuator is left holding (or safe after a fault).
 
 Time inside the controller, the actuator backend's clock included, is
-``frame_counter / frame_rate`` (the counter is authoritative, DESIGN.md), so a lock-stepped HIL
-run is the in-process run of the same seed.
+``frame_counter / frame_rate`` (the counter is authoritative, docs/conventions.md), so a
+lock-stepped HIL run is the in-process run of the same seed.
+
+What is built (pipeline, controller, backend options) comes from :mod:`prex_ctrl.runtime.assembly`,
+the functions the in-process harness uses too; what is reported, from
+:mod:`prex_ctrl.runtime.status`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from itertools import combinations
 
 import numpy as np
 
-from prex_ctrl.hil.in_process import make_controller, pipeline_settings
-from prex_ctrl.cli.wind_command import json_safe
 from prex_ctrl.config import Config
 from prex_ctrl.estimation.pol import slopes_to_m_per_m
 from prex_ctrl.estimation.pipeline import PrexPipeline
-from prex_ctrl.estimation.subapertures import wind_fit_inputs
 from prex_ctrl.estimation.wind_fit_runner import warm_up_slopes
+from prex_ctrl.runtime.assembly import actuator_options, geometry_from_static, make_controller, make_pipeline
+from prex_ctrl.runtime.status import PROTOCOL, ControllerLog, StatusPublisher, status_message
 
-PROTOCOL = "prex-wire 1"
+__all__ = ["FIT_HISTORY_UNRECORDED", "PROTOCOL", "ControllerLog", "ControllerNode", "RTCRestartError",
+           "static_changes"]
+
 #: Wind updates the pipeline keeps when the node does not record (one a second: the last 10 s; the status stream carries each).
 FIT_HISTORY_UNRECORDED = 10
-
-
-@dataclass
-class ControllerLog:
-    """What the controller did, frame by frame (for the closed-loop table and reports)."""
-
-    frame_counter: list[int] = field(default_factory=list)
-    setpoints_m: list[np.ndarray] = field(default_factory=list)
-    pistons_m: list[np.ndarray] = field(default_factory=list)
-    gate_weight: list[float] = field(default_factory=list)
-    step_s: list[float] = field(default_factory=list)
 
 
 class RTCRestartError(ConnectionError):
@@ -120,7 +111,7 @@ class ControllerNode:
 
         from drivers.actuators import open_actuator
         from drivers.rtc_client import RTCClient
-        from drivers.zmq_security import LinkSecurity, secure_server, start_authenticator
+        from drivers.zmq_security import LinkSecurity
 
         self.config = config
         links = config.links
@@ -133,75 +124,38 @@ class ControllerNode:
             context=self.context, stall_timeout_s=links.stall_timeout_s,
             request_timeout_s=links.request_timeout_s, request_retries=links.request_retries,
             fringe_endpoint=links.fringe_endpoint)
+        self.pipeline = None
+        self.actuator = None
+        self.publisher = None
         try:
             static = [self.rtc.fetch_static(name) for name in self.names]
-        except BaseException:  # no RTC (yet): release the sockets before the caller retries
-            self.rtc.close()
-            if self._own_context:
-                self.context.term()
+            geometry = geometry_from_static(config, self.names, static)
+        except BaseException:  # no RTC (yet), or not the config's: release the sockets before the caller retries
+            self._release()
             raise
+        self.frame_rate_hz = geometry.frame_rate_hz
         ref = static[0]
-        for name, s in zip(self.names[1:], static[1:]):
-            if not (np.array_equal(s.subap_mask, ref.subap_mask) and np.array_equal(s.interaction_matrix,
-                                                                                    ref.interaction_matrix)):
-                raise ValueError(f"telescope {name}: subaperture mask or interaction matrix differs from "
-                                 f"{self.names[0]}'s; one P-REx pipeline needs them equal")
-        self.frame_rate_hz = float(ref.frame_rate_hz)
-        if abs(self.frame_rate_hz - config.ao.frame_rate_hz) > 1e-9 * self.frame_rate_hz:
-            raise ValueError(f"the RTC runs at {self.frame_rate_hz} Hz but ao.frame_rate_hz is "
-                             f"{config.ao.frame_rate_hz} Hz")
         self.slope_units = ref.slope_units
         self.static = static  # what the pipeline was built for: an RTC restart must serve the same
-        tel = config.telescope
-        options = {**pipeline_settings(config.controller),
-                   "fit_history_limit": None if record else FIT_HISTORY_UNRECORDED, **(pipeline_options or {})}
+        options = {"fit_history_limit": None if record else FIT_HISTORY_UNRECORDED, **(pipeline_options or {})}
         runner = options.pop("fit_runner", config.controller.wind_fit_runner)
-        options["wind_options"] = {**wind_fit_inputs(ref.subap_mask, tel.diameter_m, tel.central_obstruction_m),
-                                   **options.get("wind_options", {})}
-
-        def pipeline(runner: str) -> PrexPipeline:
-            return PrexPipeline(len(self.names), ref.interaction_matrix, ref.subap_mask,
-                                ref.loop_delay_frames, self.frame_rate_hz, ref.subap_pitch_m,
-                                fit_runner=runner, **options)
-
-        with pipeline("inline") as throwaway:  # compile now, not mid-loop
-            _warm_up(throwaway, ref.subap_mask, ref.interaction_matrix.shape[1])
-        self.pipeline = pipeline(runner)
-        self.actuator = None
-        self._authenticator = None
-        self.status_socket = None
+        with make_pipeline(config, geometry, fit_runner="inline", **options) as throwaway:  # compile now, not mid-loop
+            _warm_up(throwaway, geometry.subap_mask, geometry.n_commands)
+        self.pipeline = make_pipeline(config, geometry, fit_runner=runner, **options)
         try:
             self.mode = mode
             self.controller = make_controller(config, mode, woofer_gain, crossover_hz, **(controller_options or {}))
-            limits = config.actuator_limits
-            actuator_options: dict = {
-                "stroke_m": limits.stroke_m,
-                "max_step_m": limits.slew_rate_m_s / self.frame_rate_hz,
-                "send_retries": links.send_retries,
-                "status_timeout_s": links.actuator_status_timeout_s,
-            }
-            if links.actuator == "zmq":
-                actuator_options.update(command_endpoint=links.actuator_command_endpoint,
-                                        status_endpoint=links.actuator_status_endpoint,
-                                        security=self.security, context=self.context)
-            elif links.actuator == "can":
-                actuator_options.update(interface=links.can.interface, channel=links.can.channel,
-                                        bus_options=links.can.bus_options)
-            self.actuator = open_actuator(links.actuator, lines=config.delay_line_indices, **actuator_options)
-            if self.security.curve:  # the status PUB is a server: only authorised displays may listen
-                self._authenticator = start_authenticator(self.context, self.security)
-            self.status_socket = self.context.socket(zmq.PUB)
-            self.status_socket.setsockopt(zmq.LINGER, 0)
-            secure_server(self.status_socket, links.status_endpoint, self.security)
-            self.status_socket.bind(links.status_endpoint)
+            self.actuator = open_actuator(links.actuator, lines=config.delay_line_indices,
+                                          **actuator_options(config, self.frame_rate_hz, security=self.security,
+                                                             context=self.context))
+            self.publisher = StatusPublisher(self.context, links.status_endpoint, self.security,
+                                             links.status_rate_hz)
         except BaseException:  # release what was opened: the lines, the worker, the sockets
             if self.actuator is not None:
                 self.actuator.close()
             self._release()
             raise
-        self._status_period_s = 1.0 / links.status_rate_hz
         self._busy_poll = bool(links.busy_poll)
-        self._next_status = 0.0
         self.frozen = False
         self.freezes = 0
         self.last_counter: int | None = None
@@ -261,9 +215,8 @@ class ControllerNode:
             self.freezes += 1
             self.actuator.hold("telemetry stalled")
         self.actuator.poll_status(timeout_s=0.0)
-        if now >= self._next_status:
-            self._publish_status()
-            self._next_status = now + self._status_period_s
+        if self.publisher.due(now):
+            self.publisher.publish(self.status())
         return acted
 
     def _receive(self, timeout_s: float):
@@ -389,29 +342,18 @@ class ControllerNode:
         return "ok"
 
     def status(self) -> dict:
-        """The status object of docs/protocol.md section 6."""
-        wind = {}
-        for name, est in zip(self.names, self.pipeline.estimates):
-            if est is not None:
-                wind[name] = {key: float(getattr(est, key)) for key in (
-                    "speed_m_s", "direction_deg", "vx_m_s", "vy_m_s", "speed_err_m_s", "direction_err_deg")}
-                wind[name]["quality"] = est.quality
-        setpoints, pistons = self._last_setpoints, self._last_pistons
-        predicted = {f"{self.names[i]}-{self.names[j]}": float(pistons[i] - pistons[j])
-                     for i, j in combinations(range(len(self.names)), 2)}
-        return {
-            "protocol": PROTOCOL,
-            "timestamp_ns": time.time_ns(),
-            "frame_counter": -1 if self.last_counter is None else int(self.last_counter),
-            "verdict": self.verdict(),
-            "wind": wind,
-            "predicted_opd_m": predicted,
-            "commands_m": {str(line): float(v) for line, v in zip(self.actuator.lines, setpoints)},
-            "counters": {"rtc": self.rtc.counters(), "actuator": self.actuator.counters(),
-                         "freezes": self.freezes, "rtc restarts": self.rtc_restarts,
-                         "alarms": list(self.actuator.alarms),
-                         "controller": self.controller.counters, "wind fits": self.wind_fit_counters()},
-        }
+        """The status object of docs/protocol.md section 6 (:func:`~prex_ctrl.runtime.status.status_message`).
+
+        The delay-line clips are the controller's limiter's (``counters.controller``); the
+        actuator's counters are its link's (commands, retries, refusals, status ledger).
+        """
+        counters = {"rtc": self.rtc.counters(), "actuator": self.actuator.counters(),
+                    "freezes": self.freezes, "rtc restarts": self.rtc_restarts,
+                    "alarms": list(self.actuator.alarms),
+                    "controller": self.controller.counters, "wind fits": self.wind_fit_counters()}
+        return status_message(names=self.names, estimates=self.pipeline.estimates, pistons_m=self._last_pistons,
+                              lines=self.actuator.lines, setpoints_m=self._last_setpoints,
+                              frame_counter=self.last_counter, verdict=self.verdict(), counters=counters)
 
     def wind_fit_counters(self) -> dict:
         """Where the wind fits ran, how many, how many fell back inline, the longest wait (s)."""
@@ -420,14 +362,6 @@ class ControllerNode:
         return {"runner": runner.kind, "fits": pipeline.fit_count, "fallbacks": int(runner.fallbacks),
                 "fallback reasons": list(getattr(runner, "fallback_reasons", []))[-3:],
                 "longest wait s": pipeline.longest_fit_wait_s}
-
-    def _publish_status(self) -> None:
-        import zmq
-        try:
-            self.status_socket.send_multipart([b"status", json.dumps(json_safe(self.status())).encode()],
-                                              flags=zmq.NOBLOCK)
-        except zmq.Again:  # a slow display must never stall the loop
-            pass
 
     # ------------------------------------------------------------------ shutdown
 
@@ -440,12 +374,11 @@ class ControllerNode:
 
     def _release(self) -> None:
         """Stop the wind-fit worker and close the sockets (not the actuator)."""
-        self.pipeline.close()
+        if self.pipeline is not None:
+            self.pipeline.close()
         self.rtc.close()
-        if self.status_socket is not None:
-            self.status_socket.close(linger=0)
-        if self._authenticator is not None:  # its ZAP socket would block term()
-            self._authenticator.stop()
+        if self.publisher is not None:
+            self.publisher.close()
         if self._own_context:
             self.context.term()
 

@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 from hil_sim.plant import HILPlant
-from prex_ctrl.hil.in_process import make_pipeline, pipeline_settings
+from prex_ctrl.hil.in_process import plant_geometry
+from prex_ctrl.runtime.assembly import make_pipeline, pipeline_settings
 from prex_ctrl.config import ConfigError, load_config
 from prex_ctrl.estimation.wind_fit_runner import InlineFitRunner, ProcessFitRunner, WindFitTask, make_fit_runner
 
@@ -57,7 +58,7 @@ def _run(pipeline, res, cmd, after=None):
 
 
 def _pipeline(plant, runner, **runner_options):
-    return make_pipeline(plant, wind_window_s=WINDOW_S, wind_every_s=EVERY_S, fit_delay_s=DELAY_S,
+    return make_pipeline(plant.config, plant_geometry(plant), wind_window_s=WINDOW_S, wind_every_s=EVERY_S, fit_delay_s=DELAY_S,
                          fit_runner=runner, fit_runner_options=runner_options or None)
 
 
@@ -86,7 +87,7 @@ def test_process_runner_gives_the_inline_pistons_and_applies_at_the_same_frame(t
 
 def test_zero_delay_applies_in_the_frame_that_completes_the_window(telemetry):
     _, plant, res, cmd = telemetry
-    with make_pipeline(plant, wind_window_s=WINDOW_S, wind_every_s=EVERY_S, fit_delay_s=0.0) as pipe:
+    with make_pipeline(plant.config, plant_geometry(plant), wind_window_s=WINDOW_S, wind_every_s=EVERY_S, fit_delay_s=0.0) as pipe:
         _, fitted = _run(pipe, res[:760], cmd[:760])
     assert fitted == [499, 749]
 
@@ -94,7 +95,7 @@ def test_zero_delay_applies_in_the_frame_that_completes_the_window(telemetry):
 def test_a_bounded_fit_history_keeps_the_latest_updates(telemetry, inline_run):
     _, plant, res, cmd = telemetry
     _, _, history = inline_run
-    with make_pipeline(plant, wind_window_s=WINDOW_S, wind_every_s=EVERY_S, fit_delay_s=DELAY_S,
+    with make_pipeline(plant.config, plant_geometry(plant), wind_window_s=WINDOW_S, wind_every_s=EVERY_S, fit_delay_s=DELAY_S,
                        fit_history_limit=2) as pipe:
         _run(pipe, res, cmd)
         kept = pipe.fit_history
@@ -104,7 +105,7 @@ def test_a_bounded_fit_history_keeps_the_latest_updates(telemetry, inline_run):
         assert pipe.longest_fit_wait_s == 0.0  # inline: the fit is computed, not waited for
     for bad in (0, 1.5, True):
         with pytest.raises(ValueError, match="fit_history_limit"):
-            make_pipeline(plant, fit_history_limit=bad)
+            make_pipeline(plant.config, plant_geometry(plant), fit_history_limit=bad)
 
 
 def test_a_killed_worker_is_replaced_by_inline_fits(telemetry, inline_run):
@@ -176,11 +177,11 @@ def test_runner_direct_api_fits_the_ring_window(telemetry, inline_run):
 def test_bad_settings_are_refused(telemetry):
     _, plant, _, _ = telemetry
     with pytest.raises(ValueError, match="shorter than wind_every_s"):
-        make_pipeline(plant, wind_window_s=1.0, wind_every_s=0.5, fit_delay_s=0.5)
+        make_pipeline(plant.config, plant_geometry(plant), wind_window_s=1.0, wind_every_s=0.5, fit_delay_s=0.5)
     with pytest.raises(ValueError, match="fit_delay_s"):
-        make_pipeline(plant, fit_delay_s=-0.1)
+        make_pipeline(plant.config, plant_geometry(plant), fit_delay_s=-0.1)
     with pytest.raises(ValueError, match="wind fit runner"):
-        make_pipeline(plant, fit_runner="thread")
+        make_pipeline(plant.config, plant_geometry(plant), fit_runner="thread")
     with pytest.raises(ValueError, match="timeout_s"):
         make_fit_runner("process", WindFitTask(1, 8, 9, np.ones((2, 2), bool), np.ones((2, 2), bool),
                                                100.0, 1.0), timeout_s=0.0)

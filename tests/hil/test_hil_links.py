@@ -118,15 +118,15 @@ def test_a_controller_slower_to_start_than_links_start_timeout_is_a_clear_error(
     Here the controller's warm-up is made slower than that: the plant gives up naming the
     key, and the run fails saying the plant exited, instead of each side waiting on its own clock.
     """
-    from prex_ctrl.cli import realtime_loop
+    from prex_ctrl.runtime import node as runtime_node
 
-    warm_up = realtime_loop._warm_up
+    warm_up = runtime_node._warm_up
 
     def slow_warm_up(*args, **kwargs):
         warm_up(*args, **kwargs)
         time.sleep(6.0)
 
-    monkeypatch.setattr(realtime_loop, "_warm_up", slow_warm_up)
+    monkeypatch.setattr(runtime_node, "_warm_up", slow_warm_up)
     config = load_config(None, overrides={"simulation.duration_s": SECONDS, "array.telescopes": TWO_UTS,
                                           "links.start_timeout_s": 2.0})
     with pytest.raises(RuntimeError, match=r"plant process exited .*links\.start_timeout_s = 2\.0 s"):
