@@ -249,7 +249,7 @@ def bench_send(kind: str, n_lines: int, n_frames: int, transport: str) -> dict[s
             serve()
         send_ns = _time_calls(lambda i: send(_WARM_UP + i), n_frames, between=serve)
         counters = act.counters()
-        if act.state != "tracking" or counters["send failures"] or sum(counters["clipped slew"].values()):
+        if act.state != "tracking" or counters["send failures"] or sum(counters["refused: out of envelope"].values()):
             raise RuntimeError(f"{kind}: the run did not track cleanly: {counters}")
     finally:
         act.close()

@@ -2,9 +2,10 @@
 
 Every backend (virtual twin, CAN, ZeroMQ) commands a set of delay lines with one integer
 setpoint in nm per line and command period, and reads back their status. The policy lives
-here, once: validation of the setpoints, the last guard on stroke and slew, sequence
-counters, retries of a failing transport and the safe state, heartbeats, the status ledger
-and the "line silent" watchdog. A subclass only moves bytes, through five narrow hooks
+here, once: validation of the setpoints, the envelope check (a setpoint beyond the stroke or
+the slew step is refused as a fault, never clipped: limiting is the controller's
+``CommandLimiter``, which counts its clips), sequence counters, retries of a failing
+transport and the safe state, heartbeats, the status ledger and the "line silent" watchdog. A subclass only moves bytes, through five narrow hooks
 (the pattern of python-can's ``BusABC.recv`` -> ``_recv_internal``).
 """
 
@@ -167,12 +168,23 @@ class ActuatorBackend(abc.ABC):
 
     Notes
     -----
-    The limits here are the last guard, in integer nanometres: a transmitted setpoint
-    ``q`` always satisfies ``|q - c| <= s`` and ``|q - q_prev| <= max_step`` exactly. The
-    controller's `prex_ctrl.control.limits.CommandLimiter` normally keeps requests inside,
-    so a clip is only counted when the request exceeds a limit by more than the wire's
-    half-nanometre rounding. Before the first setpoint, the slew reference of a line is
-    its reported position if a status has arrived, else ``centre_m``.
+    The backend does not limit: the controller's limiter does, once, and feeds what it
+    applied back to its integrator (anti-windup). What reaches the backend is checked
+    against the same envelope, per line, with ``r`` the request and ``r_prev`` the previous
+    accepted request (m)::
+
+        |r - c| <= s + 0.5 nm        and        |r - r_prev| <= max_step + 0.5 nm
+
+    (the half nanometre is the wire's rounding). A command with a line outside is refused
+    whole, nothing of it transmitted: the lines enter the safe state with the alarm
+    ``"line <l>: setpoint ... beyond the envelope"``, counted per line in ``"refused: out of
+    envelope"``. A request inside is transmitted to the nearest integer nanometre within the
+    integer envelope, so that a transmitted ``q`` satisfies ``|q - c| <= s`` and
+    ``|q - q_prev| <= max_step`` exactly; that rounding moves a setpoint by at most the
+    wire's resolution and is not a clip (where ``max_step`` is not a whole number of
+    nanometres, a ramp at the full slew trails the requests by that fraction per command
+    until it ends). Before the first setpoint, the slew reference of a
+    line is its reported position if a status has arrived, else ``centre_m``.
     """
 
     #: Bits of the sequence that the link's status echoes (uint32 by default; CAN: 8 bits).
@@ -209,11 +221,11 @@ class ActuatorBackend(abc.ABC):
             raise ValueError("stroke_m and max_step_m must each span at least 1 nm")
         # The per-command state and limits are Python scalars in lists: for 2-8 lines a loop
         # over floats and ints costs a fraction of the numpy calls on arrays that small
-        # (each ~1 us), and gives the same IEEE results (see `_limit`).
+        # (each ~1 us), and gives the same IEEE results (see `_quantise`).
         self._lo_nm: list[int] = lo_nm.tolist()
         self._hi_nm: list[int] = hi_nm.tolist()
         self._step_nm: list[int] = step_nm.tolist()
-        half_nm = 0.5e-9  # a clip is counted only beyond the wire's 0.5 nm rounding
+        half_nm = 0.5e-9  # the wire's rounding: a request this close to a limit is inside it
         self._centre_l: list[float] = self._centre.tolist()
         self._stroke_lo_m: list[float] = (self._centre - self._stroke).tolist()
         self._stroke_hi_m: list[float] = (self._centre + self._stroke).tolist()
@@ -221,6 +233,9 @@ class ActuatorBackend(abc.ABC):
         self._step_tol_m: list[float] = (self._max_step + half_nm).tolist()
         self._index = {line: i for i, line in enumerate(self.lines)}
         self._last_nm: list[int] = np.round(self._centre * 1e9).astype(np.int64).tolist()
+        # The slew reference of the envelope check: the last accepted request, m (the integer
+        # sent may trail it by the rounding; checking against it would refuse a limited ramp).
+        self._last_request_m: list[float] = self._centre.tolist()
         self._started = False
         self._tracking = False  # a track command went out: the slew reference is ours from then on
         # Next sequence per line (uint32). It starts at 1 so that a node's "nothing applied
@@ -238,8 +253,7 @@ class ActuatorBackend(abc.ABC):
         self.last_reason = ""
         self.ledger = MessageLedger()
         self._counts: Counter = Counter()
-        self._clipped_stroke: list[int] = [0] * n
-        self._clipped_slew: list[int] = [0] * n
+        self._out_of_envelope: list[int] = [0] * n
         self._closed = False
 
     # ------------------------------------------------------------------ commands
@@ -267,8 +281,9 @@ class ActuatorBackend(abc.ABC):
         Returns
         -------
         ndarray, shape (n_lines,)
-            What the lines were commanded, m (integer nm): the limited setpoints, or in the
-            safe state (refused) the last ones sent, which the lines hold.
+            What the lines were commanded, m (integer nm): the setpoints to the wire's
+            resolution, or when refused (safe state, or a setpoint beyond the envelope, which
+            enters it) the last ones sent, which the lines hold.
 
         Raises
         ------
@@ -286,7 +301,9 @@ class ActuatorBackend(abc.ABC):
         if self.state == "safe":
             self._counts["refused: safe state"] += 1
             return self.last_sent_m
-        target_nm = self._limit(requested)
+        target_nm = self._quantise(requested)
+        if target_nm is None:
+            return self.last_sent_m
         if self._command_all(target_nm, Command.TRACK):
             self.state = "tracking"
             self._counts["sent"] += 1
@@ -394,6 +411,7 @@ class ActuatorBackend(abc.ABC):
             self._last_status_s[i] = self._now_s
         if not self._tracking:  # slew reference before the first setpoint: where the line is
             self._last_nm[i] = min(max(round(status.position_m * 1e9), self._lo_nm[i]), self._hi_nm[i])
+            self._last_request_m[i] = min(max(status.position_m, self._stroke_lo_m[i]), self._stroke_hi_m[i])
         if int(status.faults) & _DRIVE and self.state != "safe":
             self.safe_state(f"line {status.line} drive fault")
 
@@ -427,7 +445,10 @@ class ActuatorBackend(abc.ABC):
     # ------------------------------------------------------------------ accounting
 
     def counters(self) -> dict[str, Any]:
-        """JSON-ready counters: commands sent, retries, failures, clips, status ledger."""
+        """JSON-ready counters: commands sent, retries, failures, refusals, status ledger.
+
+        No clip counts: the backend does not clip (the controller's limiter counts its clips).
+        """
         return {
             "state": self.state,
             "sent": self._counts["sent"],
@@ -441,8 +462,7 @@ class ActuatorBackend(abc.ABC):
             "safe states": self._counts["safe states"],
             "safe-state send failures": self._counts["safe-state send failures"],
             "fault resets": self._counts["fault resets"],
-            "clipped stroke": {str(l): int(c) for l, c in zip(self.lines, self._clipped_stroke)},
-            "clipped slew": {str(l): int(c) for l, c in zip(self.lines, self._clipped_slew)},
+            "refused: out of envelope": {str(l): int(c) for l, c in zip(self.lines, self._out_of_envelope)},
             "status": self.ledger.as_dict(),
             "alarms": len(self.alarms),
         }
@@ -502,29 +522,35 @@ class ActuatorBackend(abc.ABC):
                 raise ValueError(f"setpoints_m[{i}] (line {self.lines[i]}) is not finite: {q[i]!r}")
         return values
 
-    def _limit(self, requested: list[float]) -> list[int]:
-        """Limited integer setpoints, nm; counts the clips.
+    def _quantise(self, requested: list[float]) -> list[int] | None:
+        """Integer setpoints, nm, of a request inside the envelope; None (safe state) otherwise.
 
-        Per line, in float64 and integer arithmetic (the same IEEE operations as the
-        vectorised form): stroke clip of the rounded request into ``[lo, hi]``, then slew
-        clip to ``prev +- step``. A clip is counted only where the request exceeds the limit
-        by more than the wire's 0.5 nm rounding.
+        Per line, in float64 and integer arithmetic: the envelope check of the class Notes on
+        the request in metres, then the nearest integer nanometre (half to even) within
+        ``[lo, hi]`` and ``prev +- step``. Any line outside refuses the whole command (the
+        lines are commanded together), counted per line.
         """
+        centre, stroke_tol, step_tol = self._centre_l, self._stroke_tol_m, self._step_tol_m
+        last_request = self._last_request_m
+        outside = [i for i, r in enumerate(requested)
+                   if abs(r - centre[i]) > stroke_tol[i] or abs(r - last_request[i]) > step_tol[i]]
+        if outside:
+            for i in outside:
+                self._out_of_envelope[i] += 1
+            lines = ", ".join(f"line {self.lines[i]}: setpoint {requested[i]!r} m" for i in outside)
+            self.safe_state(f"{lines} beyond the envelope (stroke {self._stroke.tolist()} m, "
+                            f"step {self._max_step.tolist()} m)")
+            return None
         out = []
         prev_nm, lo_nm, hi_nm, step_nm = self._last_nm, self._lo_nm, self._hi_nm, self._step_nm
         for i, r in enumerate(requested):
-            if abs(r - self._centre_l[i]) > self._stroke_tol_m[i]:
-                self._clipped_stroke[i] += 1
             x, lo, hi = r * 1e9, lo_nm[i], hi_nm[i]
-            # Clip, then round: lo and hi are integers, so this is round-half-even then clip,
-            # and a request beyond the float range (x = inf) never reaches round().
+            # Round, then keep within the integer envelope: lo and hi are integers, so this is
+            # round-half-even then the nearest integer inside (at most the wire's resolution away).
             target = hi if x >= hi else lo if x <= lo else round(x)
-            prev = prev_nm[i]
-            within_m = min(max(r, self._stroke_lo_m[i]), self._stroke_hi_m[i])
-            if abs(within_m - prev * 1e-9) > self._step_tol_m[i]:
-                self._clipped_slew[i] += 1
-            step = step_nm[i]
+            prev, step = prev_nm[i], step_nm[i]
             out.append(prev + step if target > prev + step else prev - step if target < prev - step else target)
+            last_request[i] = r
         return out
 
     def _command_all(self, setpoints_nm: Sequence[int], command: Command) -> bool:

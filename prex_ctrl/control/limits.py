@@ -13,6 +13,11 @@ so that ``|applied[n] - c| <= s`` and ``|applied[n] - applied[n-1]| <= r dt`` ho
 in floating point too (the last rounding is nudged toward ``applied[n-1]`` when needed).
 The caller feeds back what was applied to the woofer (anti-windup, see
 :mod:`prex_ctrl.control.woofer`).
+
+This is the one place the limits are applied and the clips counted (``stroke_hits``,
+``slew_hits``, reported in the controller's counters): the actuator backend downstream only
+checks that a setpoint lies inside the same envelope, refusing one outside as a fault, and
+never clips (see ``drivers.actuators.base.ActuatorBackend``).
 """
 from __future__ import annotations
 

@@ -142,7 +142,7 @@ def test_setpoints_arrive_as_the_integers_sent_and_positions_follow(link):
     counters = link.act.counters()
     assert counters["sent"] == 25 and counters["retries"] == 0 and link.act.state == "tracking"
     assert counters["status"]["dropped"] == {} and link.act.ledger.is_exact()
-    assert sum(counters["clipped slew"].values()) == 0 and sum(counters["clipped stroke"].values()) == 0
+    assert sum(counters["refused: out of envelope"].values()) == 0
 
 
 def test_sequences_are_consecutive_at_the_node(link):
@@ -265,10 +265,10 @@ def test_no_setpoint_outside_stroke_or_slew_is_ever_transmitted(steps, centre, b
         assert lo_nm <= nm <= hi_nm, (line, nm)
         assert abs(nm - previous[line]) <= STEP * 1e9, (line, nm, previous[line])
         previous[line] = nm
-    clipped = act.counters()
+    refused = act.counters()
     big = any(abs(q - centre) > STROKE + 1e-9 or abs(-q - centre) > STROKE + 1e-9 for q in steps)
-    if big:
-        assert sum(clipped["clipped stroke"].values()) > 0
+    if big:  # refused as a fault (the safe state), not clipped: limiting is the controller's
+        assert sum(refused["refused: out of envelope"].values()) > 0 and act.alarms
 
 
 # ---------------------------------------------------------------------------- across processes

@@ -1,8 +1,10 @@
 """The actuator path's per-frame shortcuts agree with the rules they replace.
 
-- `ActuatorBackend` limits setpoints per line in scalar arithmetic: held here to the
-  vectorised statement of the rule (stroke clip of the rounded request, then slew clip, in
-  integer nm; clips counted beyond the 0.5 nm rounding) on random limits and requests.
+- `ActuatorBackend` checks and quantises setpoints per line in scalar arithmetic: held here
+  to the vectorised statement of the rule (a request beyond the stroke or the step from the
+  previous accepted request by more than the 0.5 nm rounding refuses the command and enters
+  the safe state, counted per line; inside, the rounded request within the integer envelope)
+  on random limits and requests.
 - `encode_command` / `encode_status` pack plain ints directly: the same bytes, and the same
   errors, as the checked path.
 - `decode_command` / `decode_status` accept the common message without the step-by-step
@@ -31,7 +33,7 @@ from drivers.wire.errors import WireError
 
 
 class Reference:
-    """The limiting rule in numpy, on arrays (the form the backend's docstring states)."""
+    """The envelope rule in numpy, on arrays (the form the backend's docstring states)."""
 
     def __init__(self, stroke, step, centre) -> None:
         self.stroke, self.step, self.centre = (np.asarray(v, dtype=float) for v in (stroke, step, centre))
@@ -39,18 +41,23 @@ class Reference:
         self.hi = np.floor((self.centre + self.stroke) * 1e9).astype(np.int64)
         self.step_nm = np.floor(self.step * 1e9).astype(np.int64)
         self.prev = np.round(self.centre * 1e9).astype(np.int64)
-        self.clipped_stroke = np.zeros(self.lo.size, dtype=np.int64)
-        self.clipped_slew = np.zeros(self.lo.size, dtype=np.int64)
+        self.request = self.centre.copy()
+        self.refused = np.zeros(self.lo.size, dtype=np.int64)
+        self.safe = False
 
     def send(self, requested) -> np.ndarray:
         q = np.asarray(requested, dtype=float)
+        if self.safe:
+            return self.prev * 1e-9
         half = 0.5e-9
-        self.clipped_stroke += np.abs(q - self.centre) > self.stroke + half
-        with np.errstate(over="ignore"):  # q * 1e9 of a 1e300 request is inf: clipped to the stroke
-            target = np.clip(np.round(q * 1e9), self.lo, self.hi).astype(np.int64)
-        within = np.clip(q, self.centre - self.stroke, self.centre + self.stroke)
-        self.clipped_slew += np.abs(within - self.prev * 1e-9) > self.step + half
+        outside = (np.abs(q - self.centre) > self.stroke + half) | (np.abs(q - self.request) > self.step + half)
+        if outside.any():
+            self.refused += outside
+            self.safe = True
+            return self.prev * 1e-9
+        target = np.clip(np.round(q * 1e9), self.lo, self.hi).astype(np.int64)
         self.prev = np.clip(target, self.prev - self.step_nm, self.prev + self.step_nm)
+        self.request = q
         return self.prev * 1e-9
 
 
@@ -71,19 +78,23 @@ requests = st.one_of(
     centre_nm=st.floats(-5e5, 5e5),
     data=st.data(),
 )
-def test_limited_setpoints_and_clip_counts_follow_the_vectorised_rule(n, stroke_nm, step_nm, centre_nm, data):
+def test_sent_setpoints_and_refusal_counts_follow_the_vectorised_rule(n, stroke_nm, step_nm, centre_nm, data):
     stroke, step, centre = stroke_nm * 1e-9 + 0.3e-9, step_nm * 1e-9, centre_nm * 1e-9
     act = VirtualActuator(list(range(n)), stroke_m=stroke, max_step_m=step, centre_m=centre)
     ref = Reference(np.full(n, stroke), np.full(n, step), np.full(n, centre))
     for k in range(data.draw(st.integers(1, 12))):
-        q = data.draw(st.lists(requests, min_size=n, max_size=n))
+        if data.draw(st.booleans()):  # a request the controller's limiter could have made: inside
+            f = np.array(data.draw(st.lists(st.floats(-1.0, 1.0), min_size=n, max_size=n)))
+            q = np.clip(ref.request + f * step, centre - stroke, centre + stroke).tolist()
+        else:
+            q = data.draw(st.lists(requests, min_size=n, max_size=n))
         sent = act.send(q, now_s=0.002 * (k + 1))
         expected = ref.send(q)
         np.testing.assert_array_equal(sent, expected)
         assert sent.dtype == np.float64 and sent.shape == (n,)
     c = act.counters()
-    assert [c["clipped stroke"][str(i)] for i in range(n)] == ref.clipped_stroke.tolist()
-    assert [c["clipped slew"][str(i)] for i in range(n)] == ref.clipped_slew.tolist()
+    assert [c["refused: out of envelope"][str(i)] for i in range(n)] == ref.refused.tolist()
+    assert (act.state == "safe") == ref.safe
     np.testing.assert_array_equal(act.positions_m, ref.prev * 1e-9)
 
 
