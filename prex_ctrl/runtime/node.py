@@ -4,7 +4,8 @@
 :class:`TwoStageController`) to the real-time links of ``config.links``: an
 :class:`drivers.rtc_client.RTCClient` (AO frames, FT measurements, static data), an actuator
 backend from the driver registry (``zmq``, ``can``, ``virtual``) and a status PUB (JSON,
-docs/protocol.md section 6). The same code runs against the HIL plant (``prex hil``) and
+docs/protocol.md section 6). The delay-line limits are the controller's limiter's, applied and
+counted there once; the backend only checks them. The same code runs against the HIL plant (``prex hil``) and
 against a telescope (``prex run``): only the endpoints and driver names in the config differ.
 
 Policy, per event:
@@ -14,7 +15,8 @@ Policy, per event:
 - telemetry stalled longer than ``links.stall_timeout_s`` -> the tweeter is frozen (no
   frames, no increments) and the actuator holds its position; the first new frame set
   resumes tracking;
-- an actuator alarm (send failures beyond the retries, bus-off, a silent or faulty line)
+- an actuator alarm (send failures beyond the retries, bus-off, a silent or faulty line, a
+  setpoint outside the backend's envelope: the controller's limiter and the link disagree)
   -> the backend is in its safe state; the loop keeps receiving and reporting, commands
   are refused until a fault reset;
 - on close the actuator is left holding (or safe after a fault).
