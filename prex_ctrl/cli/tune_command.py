@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from prex_ctrl.control.modes import MODE_OPEN, MODE_PREX_WOOFER, MODE_WOOFER
-from prex_ctrl.cli.wind_command import json_safe
+from prex_ctrl.runtime.status import json_safe
 from hil_sim.config import PlantConfig, load_plant_config
 
 __all__ = ["OpenLoopSpectra", "format_designs", "register", "run", "tune_designs"]

@@ -9,7 +9,7 @@ import pytest
 from hil_sim.plant import HILPlant
 from hil_sim.recording.recorder import record_run
 from prex_ctrl.estimation.site_wind import site_comparison
-from hil_sim.config import load_plant_configconfig
+from hil_sim.config import load_plant_config
 from prex_ctrl.estimation.wind_fit import WindEstimate
 
 ONE_UT = [{"name": "U1", "x_m": -9.925, "y_m": -20.335}]
