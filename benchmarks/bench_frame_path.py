@@ -8,7 +8,7 @@ In one process, over real ZeroMQ sockets (inproc by default, or ipc or loopback 
    float32 on the wire) with increasing counters; the whole set is queued before the timer
    starts, so the figure is the client's work, not the link's latency. Two rows time the
    decoding alone on a received ``zmq.Frame`` list: `decode_ao_frame`, and
-   `FrameLedger.decode` (the per-telescope decoder and counting that ``receive`` uses).
+   `MessageLedger.decode` (the per-telescope decoder and counting that ``receive`` uses).
 2. ``ActuatorBackend.send`` for 2 and 4 delay lines: the policy (validation, stroke and slew
    limits, sequences, heartbeat clock) and the transport, for the in-memory twin (policy
    only), the ZeroMQ backend talking to a real `hil_sim.nodes.delay_line_node_zmq.ZmqDelayLineNode`,
@@ -47,11 +47,12 @@ import numpy as np
 import zmq
 
 import drivers
-from drivers.wire.can_frames import Command
+from drivers.wire.actuator_states import Command
 from drivers.wire.actuator import encode_command
 from drivers.actuators import open_actuator
 from drivers.rtc_client import FrameSet, RTCClient
-from drivers.wire.ao import FrameLedger, decode_ao_frame
+from drivers.wire.ao import AOFrameDecoder, decode_ao_frame
+from drivers.wire.ledger import MessageLedger
 from drivers.zmq_security import LinkSecurity
 from hil_sim.nodes.delay_line_node_can import CanDelayLineNode
 from hil_sim.nodes.delay_line_node_zmq import ZmqDelayLineNode
@@ -165,7 +166,7 @@ def bench_receive(n_telescopes: int, n_frames: int, transport: str) -> dict[str,
             kept.append(probe.recv_multipart(copy=False))
         probe.close(0)
         decode_ns = _time_calls(lambda i: decode_ao_frame(kept[i % len(kept)]), n_frames)
-        ledger = FrameLedger()  # the stream's decoder, as RTCClient uses it (one ledger per telescope)
+        ledger = MessageLedger(AOFrameDecoder().decode)  # the stream's decoder, as RTCClient uses it (one ledger per telescope)
         ledger_ns = _time_calls(lambda i: ledger.decode(kept[0]), n_frames)
         ledgers_exact = all(ledger.is_exact() for ledger in client.ledgers.values())
         if not ledgers_exact:
@@ -176,7 +177,7 @@ def bench_receive(n_telescopes: int, n_frames: int, transport: str) -> dict[str,
         ctx.term()
     return {f"receive {n_telescopes} telescopes": _stats_us(receive_ns),
             "decode_ao_frame 1 AO message": _stats_us(decode_ns),
-            "FrameLedger.decode 1 AO message": _stats_us(ledger_ns)}
+            "MessageLedger.decode 1 AO message": _stats_us(ledger_ns)}
 
 
 # ---------------------------------------------------------------------- actuator side

@@ -70,7 +70,7 @@ from typing import Any
 import numpy as np
 import zmq
 
-from drivers.wire.can_frames import Command
+from drivers.wire.actuator_states import Command
 from drivers.wire.actuator import decode_command
 from drivers.wire.errors import WireError
 from prex_ctrl.config import Config, load_config

@@ -41,13 +41,14 @@ from drivers.wire.fringe import (
     decode_fringe_measurement,
 )
 from drivers.wire.ao import (
+    AOFrameDecoder,
     AOWireFrame,
-    FrameLedger,
     StaticData,
     WireError,
     decode_static_reply,
     encode_static_request,
 )
+from drivers.wire.ledger import MessageLedger
 from drivers.zmq_security import LinkSecurity, secure_client
 
 __all__ = ["RTCClient", "RTCLinkError", "FrameSet", "OTHER_TOPICS", "FRINGE_TRACKER"]
@@ -131,7 +132,7 @@ class RTCClient:
 
     Attributes
     ----------
-    ledgers : dict of str to FrameLedger
+    ledgers : dict of str to MessageLedger
         One per telescope, plus `OTHER_TOPICS` (messages with a bad or unknown topic,
         ``unknown telescope`` for ``ao/<name>`` with a name not configured) and
         `FRINGE_TRACKER` (FT messages; ``shape mismatch`` also for a number of OPDs other
@@ -199,9 +200,11 @@ class RTCClient:
         self.request_retries = int(request_retries)
         self.max_pending_sets = int(max_pending_sets)
 
-        self.ledgers: dict[str, FrameLedger] = {name: FrameLedger() for name in names}
-        self.ledgers[OTHER_TOPICS] = FrameLedger()
-        self.ledgers[FRINGE_TRACKER] = FrameLedger()
+        # Each telescope's ledger decodes with its own stream decoder (it remembers the
+        # stream's layout); the other two count messages decoded here.
+        self.ledgers: dict[str, MessageLedger] = {name: MessageLedger(AOFrameDecoder().decode) for name in names}
+        self.ledgers[OTHER_TOPICS] = MessageLedger()
+        self.ledgers[FRINGE_TRACKER] = MessageLedger()
         self.gaps: dict[str, int] = {name: 0 for name in names}
         self._by_topic = {_AO_PREFIX + name.encode("ascii"): name for name in names}
         self._last: dict[str, int | None] = {name: None for name in names}
@@ -446,10 +449,7 @@ class RTCClient:
         if measurement.opd_m.size != self.n_baselines:
             ledger.drop("shape mismatch")
             return None
-        # FrameLedger.decode is the AO decoder; count a decoded FT message the same way.
-        ledger.received += 1
-        ledger.decoded += 1
-        ledger.used += 1
+        ledger.use()
         n, last = measurement.counter, self._last_fringe
         if last is not None and n <= last:
             ledger.reject("duplicate" if n == last else "stale")

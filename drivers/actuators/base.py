@@ -15,16 +15,17 @@ import math
 import time
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from drivers.wire.can_frames import Command, ControllerState, DelayLineFault
+from drivers.wire.actuator_states import Command, ControllerState, DelayLineFault
 from drivers.wire.errors import WireError
+from drivers.wire.ledger import MessageLedger
 
-__all__ = ["ActuatorBackend", "ActuatorStatus", "ActuatorTransportError", "MessageLedger"]
+__all__ = ["ActuatorBackend", "ActuatorStatus", "ActuatorTransportError"]
 
 State = Literal["tracking", "hold", "safe"]
 #: Highest delay-line index on both links (the CAN identifier's low nibble, 0-7).
@@ -65,37 +66,6 @@ class ActuatorStatus:
     position_m: float
     faults: DelayLineFault
     timestamp_ns: int | None = None
-
-
-@dataclass
-class MessageLedger:
-    """Exact accounting of received messages: ``received == used + sum(dropped)``.
-
-    The rule of the telemetry `drivers.wire.ao.FrameLedger`, for any link whose
-    decoding happens outside the ledger (the backends' status, the emulated nodes' commands).
-    """
-
-    received: int = 0
-    used: int = 0
-    dropped: Counter = field(default_factory=Counter)
-
-    def use(self) -> None:
-        """Count one message received and used."""
-        self.received += 1
-        self.used += 1
-
-    def drop(self, reason: str) -> None:
-        """Count one message received and dropped for ``reason``."""
-        self.received += 1
-        self.dropped[reason] += 1
-
-    def is_exact(self) -> bool:
-        """True when ``received == used + sum(dropped)``."""
-        return self.received == self.used + sum(self.dropped.values())
-
-    def as_dict(self) -> dict[str, Any]:
-        """JSON-ready counters."""
-        return {"received": self.received, "used": self.used, "dropped": dict(self.dropped)}
 
 
 def _check_lines(lines: Sequence[int]) -> tuple[int, ...]:

@@ -14,7 +14,8 @@ from typing import Any
 
 import can
 
-from drivers.wire.can_frames import Command, ControllerState, SetpointCodec
+from drivers.wire.actuator_states import Command, ControllerState
+from drivers.wire.can_frames import SetpointCodec
 from drivers.actuators.base import ActuatorBackend, ActuatorStatus, ActuatorTransportError
 from drivers.wire.errors import WireError
 
@@ -98,7 +99,7 @@ class CanActuator(ActuatorBackend):
     def _transmit_setpoint(
         self, line: int, sequence: int, setpoint_nm: int, command: Command, timestamp_ns: int
     ) -> None:
-        frame = self.codec.encode_setpoint(line, setpoint_nm * 1e-9, sequence, command)
+        frame = self.codec.encode_setpoint(line, setpoint_nm, sequence, command)
         self._send(frame.arbitration_id, frame.data)
 
     def _transmit_heartbeat(self, line: int, counter: int, state: ControllerState) -> None:
@@ -118,7 +119,7 @@ class CanActuator(ActuatorBackend):
         if raw.is_extended_id or raw.is_remote_frame:
             raise WireError("unknown id", f"0x{raw.arbitration_id:X} (extended or remote)")
         status = self.codec.decode_status(raw.arbitration_id, raw.data)
-        return ActuatorStatus(status.line, status.sequence_echo, status.position_m, status.faults, None)
+        return ActuatorStatus(status.line, status.sequence_echo, status.position_nm * 1e-9, status.faults, None)
 
     def _close_transport(self) -> None:
         if self._owns_bus:

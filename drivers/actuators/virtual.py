@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from drivers.wire.can_frames import Command, ControllerState, DelayLineFault
+from drivers.wire.actuator_states import Command, ControllerState, DelayLineFault
 from drivers.actuators.base import ActuatorBackend, ActuatorStatus
 
 __all__ = ["VirtualActuator"]

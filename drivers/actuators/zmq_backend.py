@@ -13,7 +13,7 @@ from typing import Any
 
 import zmq
 
-from drivers.wire.can_frames import Command, ControllerState
+from drivers.wire.actuator_states import Command, ControllerState
 from drivers.wire.actuator import decode_status_fields, encode_command, status_topic
 from drivers.actuators.base import ActuatorBackend, ActuatorStatus, ActuatorTransportError
 

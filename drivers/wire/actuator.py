@@ -20,8 +20,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from drivers.wire.can_frames import Command, DelayLineFault
-from drivers.wire.errors import WireError
+from drivers.wire.actuator_states import Command, DelayLineFault
+from drivers.wire.protocol import (
+    VERSION,
+    WireError,
+    as_bytes,
+    check_int,
+    check_version,
+    decoder_safety_net,
+    require_parts,
+)
 
 __all__ = [
     "COMMAND_MAGIC",
@@ -41,14 +49,12 @@ __all__ = [
 
 COMMAND_MAGIC = b"PRXA"
 STATUS_MAGIC = b"PRXD"
-VERSION = 1
 #: Highest delay-line index: the same indices as on CAN (the identifier's low nibble, 0-7).
 MAX_LINE = 7
 
 _COMMAND = struct.Struct("<4sHHIqqB")  # magic, version, line, sequence, t_ns, setpoint_nm, command
 _STATUS = struct.Struct("<4sHHIqqH")  # magic, version, line, sequence, t_ns, position_nm, faults
-_VERSION_AT = struct.Struct("<H")
-_VERSION_BYTES = _VERSION_AT.pack(VERSION)
+_VERSION_BYTES = struct.pack("<H", VERSION)
 _PARTS = 2
 _FAULT_BITS = 0xFF  # bits 8-15 of `faults` are reserved: sent as 0, ignored on receipt
 _INT64 = (-(2**63), 2**63 - 1)
@@ -130,18 +136,6 @@ def _check_line(line: int) -> int:
     return line
 
 
-def _check_int(value: int, name: str, low: int, high: int) -> int:
-    if isinstance(value, bool):
-        raise ValueError(f"{name} must be an integer, got {value!r}")
-    try:
-        number = int(value)
-    except (TypeError, ValueError, OverflowError) as exc:
-        raise ValueError(f"{name} must be an integer, got {value!r}") from exc
-    if number != value or not low <= number <= high:
-        raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
-    return number
-
-
 def encode_command(
     line: int, sequence: int, timestamp_ns: int, setpoint_nm: int, command: Command = Command.TRACK
 ) -> list[bytes]:
@@ -181,9 +175,9 @@ def encode_command(
         except struct.error:
             pass
     line = _check_line(line)
-    sequence = _check_int(sequence, "sequence", 0, 2**32 - 1)
-    timestamp_ns = _check_int(timestamp_ns, "timestamp_ns", *_INT64)
-    setpoint_nm = _check_int(setpoint_nm, "setpoint_nm", *_INT64)
+    sequence = check_int(sequence, "sequence", 0, 2**32 - 1)
+    timestamp_ns = check_int(timestamp_ns, "timestamp_ns", *_INT64)
+    setpoint_nm = check_int(setpoint_nm, "setpoint_nm", *_INT64)
     try:
         code = int(Command(command))
     except ValueError:
@@ -230,27 +224,15 @@ def encode_status(
         except struct.error:
             pass
     line = _check_line(line)
-    sequence = _check_int(sequence, "sequence", 0, 2**32 - 1)
-    timestamp_ns = _check_int(timestamp_ns, "timestamp_ns", *_INT64)
-    position_nm = _check_int(position_nm, "position_nm", *_INT64)
-    bits = _check_int(int(faults), "faults", 0, _FAULT_BITS)
+    sequence = check_int(sequence, "sequence", 0, 2**32 - 1)
+    timestamp_ns = check_int(timestamp_ns, "timestamp_ns", *_INT64)
+    position_nm = check_int(position_nm, "position_nm", *_INT64)
+    bits = check_int(int(faults), "faults", 0, _FAULT_BITS)
     payload = _STATUS.pack(STATUS_MAGIC, VERSION, line, sequence, timestamp_ns, position_nm, bits)
     return [status_topic(line), payload]
 
 
 # ---------------------------------------------------------------------------- decoders
-
-
-def _as_bytes(part: Any) -> bytes:
-    if isinstance(part, bytes):
-        return part
-    buf = getattr(part, "buffer", part)  # zmq.Frame exposes .buffer
-    if isinstance(buf, str):
-        raise WireError("not bytes", "str")
-    try:
-        return memoryview(buf).tobytes()
-    except TypeError:
-        raise WireError("not bytes", type(part).__name__) from None
 
 
 def _decode(parts: Sequence[Any], prefix: bytes, magic: bytes, layout: struct.Struct) -> tuple:
@@ -265,9 +247,8 @@ def _decode(parts: Sequence[Any], prefix: bytes, magic: bytes, layout: struct.St
                 fields = layout.unpack(payload)
                 if fields[2] == line:
                     return fields
-    if isinstance(parts, (bytes, bytearray, memoryview, str)) or not hasattr(parts, "__len__"):
-        raise WireError("not bytes", "a multipart message is a sequence of byte buffers")
-    raw = [_as_bytes(p) for p in parts]
+    require_parts(parts)
+    raw = [as_bytes(p) for p in parts]
     if len(raw) < _PARTS:
         raise WireError("missing frames", f"{len(raw)} of {_PARTS}")
     topic, payload = raw[0], raw[1]
@@ -276,15 +257,7 @@ def _decode(parts: Sequence[Any], prefix: bytes, magic: bytes, layout: struct.St
     if (not topic.startswith(prefix) or not name.isdigit() or not name.isascii()
             or (len(name) > 1 and name[:1] == b"0")):
         raise WireError("bad topic", repr(topic[:40]))
-    if len(payload) < 4:
-        raise WireError("truncated", "payload shorter than its magic")
-    if payload[:4] != magic:
-        raise WireError("bad magic", repr(payload[:4]))
-    if len(payload) < 6:
-        raise WireError("truncated", "payload shorter than its version")
-    (version,) = _VERSION_AT.unpack_from(payload, 4)
-    if version != VERSION:
-        raise WireError("unknown version", str(version))
+    check_version(payload, magic)
     if len(raw) > _PARTS:
         raise WireError("extra frames", f"{len(raw)} of {_PARTS}")
     if len(payload) < layout.size:
@@ -300,6 +273,7 @@ def _decode(parts: Sequence[Any], prefix: bytes, magic: bytes, layout: struct.St
     return fields
 
 
+@decoder_safety_net
 def decode_command(parts: Sequence[Any]) -> CommandMessage:
     """Decode one delay-line command message.
 
@@ -324,15 +298,10 @@ def decode_command(parts: Sequence[Any]) -> CommandMessage:
     WireError
         On any malformed input, with its ``reason``; never any other exception.
     """
-    try:
-        _, _, line, sequence, t_ns, setpoint_nm, code = _decode(parts, b"dl/", COMMAND_MAGIC, _COMMAND)
-        if code not in Command._value2member_map_:
-            raise WireError("bad value", f"command {code}")
-        return CommandMessage(line, sequence, t_ns, setpoint_nm, Command(code))
-    except WireError:
-        raise
-    except Exception as exc:  # safety net: the contract is "only WireError escapes"
-        raise WireError("internal error", f"{type(exc).__name__}: {exc}") from None
+    _, _, line, sequence, t_ns, setpoint_nm, code = _decode(parts, b"dl/", COMMAND_MAGIC, _COMMAND)
+    if code not in Command._value2member_map_:
+        raise WireError("bad value", f"command {code}")
+    return CommandMessage(line, sequence, t_ns, setpoint_nm, Command(code))
 
 
 def decode_status(parts: Sequence[Any]) -> StatusMessage:
@@ -350,6 +319,7 @@ def decode_status(parts: Sequence[Any]) -> StatusMessage:
     return StatusMessage(*decode_status_fields(parts))
 
 
+@decoder_safety_net
 def decode_status_fields(parts: Sequence[Any]) -> tuple[int, int, int, int, DelayLineFault]:
     """`decode_status` without the `StatusMessage`: for a receiver that builds its own record.
 
@@ -364,10 +334,5 @@ def decode_status_fields(parts: Sequence[Any]) -> tuple[int, int, int, int, Dela
     WireError
         On any malformed input, with its ``reason``; never any other exception.
     """
-    try:
-        _, _, line, sequence, t_ns, position_nm, bits = _decode(parts, b"dls/", STATUS_MAGIC, _STATUS)
-        return line, sequence, t_ns, position_nm, _FAULTS[bits & _FAULT_BITS]
-    except WireError:
-        raise
-    except Exception as exc:
-        raise WireError("internal error", f"{type(exc).__name__}: {exc}") from None
+    _, _, line, sequence, t_ns, position_nm, bits = _decode(parts, b"dls/", STATUS_MAGIC, _STATUS)
+    return line, sequence, t_ns, position_nm, _FAULTS[bits & _FAULT_BITS]

@@ -17,14 +17,30 @@ Nothing here opens a socket: the transport lives in the RTC client and emulator.
 from __future__ import annotations
 
 import struct
-from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from drivers.wire.errors import WireError
+from drivers.wire.protocol import (
+    DTYPE_CODES,
+    FLAT_TYPES,
+    FLOAT_CODES,
+    PROTOCOL,
+    VERSION,
+    WireError,
+    as_buffer,
+    byte_view,
+    check_version,
+    decoder_safety_net,
+    descriptor,
+    map_array,
+    part_bytes,
+    read_descriptors,
+    require_parts,
+    wire_array,
+)
 
 __all__ = [
     "PROTOCOL",
@@ -44,31 +60,17 @@ __all__ = [
     "encode_static_reply",
     "encode_error_reply",
     "decode_static_reply",
-    "FrameLedger",
 ]
 
-PROTOCOL = "prex-wire 1"
-VERSION = 1
 AO_MAGIC = b"PRXT"
 STATIC_MAGIC = b"PRXS"
 ERROR_MAGIC = b"PRXE"
 
-#: dtype code (uint8 on the wire) -> little-endian numpy dtype.
-DTYPE_CODES: dict[int, np.dtype] = {
-    1: np.dtype("<f4"),
-    2: np.dtype("<f8"),
-    3: np.dtype("u1"),
-}
-_CODE_OF = {dt: code for code, dt in DTYPE_CODES.items()}
-_FLOAT_CODES = (1, 2)
-
 _AO_FIXED = struct.Struct("<4sHHqqBB")  # magic, version, telescope, counter, t_ns, n_arrays, flags
 _STATIC_FIXED = struct.Struct("<4sHHIddBB")  # magic, version, telescope, delay, pitch, rate, n, units_len
-_DESC = struct.Struct("<BB")  # dtype code, ndim
 _VERSION_AT = struct.Struct("<H")
 _COUNTER_TIME = struct.Struct("<qq")  # the two fields of the AO header that change every frame
 _COUNTER_AT = 8  # byte offset of the frame counter in the AO header
-_SHAPES = {n: struct.Struct(f"<{n}I") for n in range(4)}  # uint32 shapes of the usual ndims
 # Printable ASCII without space (0x21-0x7E): a name is valid when deleting these leaves nothing.
 _PRINTABLE = bytes(range(0x21, 0x7F))
 _AO_PARTS = 4
@@ -142,100 +144,6 @@ class StaticData:
 
 # ---------------------------------------------------------------------------- helpers
 
-try:  # a received part is a zmq.Frame; pyzmq is needed only by the transports
-    from zmq import Frame as _ZmqFrame
-except ImportError:  # pragma: no cover - the package depends on pyzmq
-    _ZmqFrame = bytes
-#: Part types whose len() is their byte count and whose buffer is flat bytes (format "B").
-_FLAT_TYPES = frozenset({bytes, _ZmqFrame})
-
-
-def _part_bytes(part: Any) -> bytes:
-    """The bytes of a part of a `_FLAT_TYPES` type (a zmq.Frame caches its copy)."""
-    return part if type(part) is bytes else part.bytes
-
-
-def _wire_array(array: Any, name: str, codes: tuple[int, ...]) -> tuple[int, np.ndarray]:
-    """Return (dtype code, C-contiguous little-endian array); copies only when needed."""
-    arr = np.asarray(array)
-    le = arr.dtype.newbyteorder("<")
-    code = _CODE_OF.get(np.dtype(le))
-    if code is None or code not in codes:
-        allowed = ", ".join(str(DTYPE_CODES[c]) for c in codes)
-        raise ValueError(f"{name}: dtype {arr.dtype} not allowed on the wire ({allowed})")
-    if arr.dtype != le or not arr.flags.c_contiguous:
-        arr = np.ascontiguousarray(arr, dtype=le)
-    return code, arr
-
-
-def _descriptor(code: int, shape: tuple[int, ...]) -> bytes:
-    for n in shape:
-        if not 0 <= n < 2**32:
-            raise ValueError(f"array dimension {n} does not fit a uint32")
-    return _DESC.pack(code, len(shape)) + struct.pack(f"<{len(shape)}I", *shape)
-
-
-def _view(arr: np.ndarray) -> memoryview:
-    """Flat byte memoryview of a C-contiguous array (zero-copy)."""
-    return memoryview(arr).cast("B") if arr.size else memoryview(b"")
-
-
-def _as_buffer(part: Any) -> memoryview:
-    """A received part as a flat byte memoryview; ``zmq.Frame`` via its buffer."""
-    if isinstance(part, (bytes, bytearray)):
-        return memoryview(part)
-    buf = getattr(part, "buffer", part)  # zmq.Frame exposes .buffer
-    try:
-        view = memoryview(buf)
-    except TypeError as exc:
-        raise WireError("not bytes", type(part).__name__) from exc
-    if not view.contiguous:
-        raise WireError("not bytes", "non-contiguous buffer")
-    return view.cast("B") if (view.format != "B" or view.ndim != 1) else view
-
-
-def _read_descriptors(
-    header: memoryview, offset: int, count: int
-) -> tuple[list[tuple[int, tuple[int, ...]]], int]:
-    out = []
-    for _ in range(count):
-        if len(header) < offset + _DESC.size:
-            raise WireError("truncated", "array descriptor")
-        code, ndim = _DESC.unpack_from(header, offset)
-        offset += _DESC.size
-        if len(header) < offset + 4 * ndim:
-            raise WireError("truncated", "array shape")
-        layout = _SHAPES.get(ndim) or struct.Struct(f"<{ndim}I")
-        shape = layout.unpack_from(header, offset)
-        offset += 4 * ndim
-        out.append((code, tuple(shape)))
-    return out, offset
-
-
-def _map(part: memoryview, code: int, shape: tuple[int, ...], name: str) -> np.ndarray:
-    dtype = DTYPE_CODES[code]
-    count = 1
-    for n in shape:
-        count *= n
-    if len(part) != count * dtype.itemsize:
-        raise WireError(
-            "shape mismatch", f"{name}: {len(part)} bytes for shape {shape} of {dtype}"
-        )
-    return np.frombuffer(part, dtype=dtype, count=count).reshape(shape)
-
-
-def _check_version(header: memoryview, magic: bytes) -> int:
-    if len(header) < 4:
-        raise WireError("truncated", "header shorter than its magic")
-    if bytes(header[:4]) != magic:
-        raise WireError("bad magic", repr(bytes(header[:4])))
-    if len(header) < 6:
-        raise WireError("truncated", "header shorter than its version")
-    (version,) = _VERSION_AT.unpack_from(header, 4)
-    if version != VERSION:
-        raise WireError("unknown version", str(version))
-    return version
-
 
 def _telescope_name(topic: memoryview, prefix: bytes) -> str:
     raw = bytes(topic)
@@ -301,20 +209,21 @@ def encode_ao_frame(
         raise ValueError(f"frame counter {counter} must be a non-negative int64")
     if not -(2**63) <= int(timestamp_ns) < 2**63:
         raise ValueError(f"timestamp_ns {timestamp_ns} does not fit an int64")
-    s_code, slopes = _wire_array(residual_slopes, "residual_slopes", _FLOAT_CODES)
-    c_code, cmds = _wire_array(commands, "commands", _FLOAT_CODES)
+    s_code, slopes = wire_array(residual_slopes, "residual_slopes", FLOAT_CODES)
+    c_code, cmds = wire_array(commands, "commands", FLOAT_CODES)
     if slopes.ndim != 3 or slopes.shape[0] != 2 or slopes.shape[1] != slopes.shape[2] or slopes.shape[1] < 1:
         raise ValueError(f"residual_slopes must be (2, N, N), got {slopes.shape}")
     if cmds.ndim != 1:
         raise ValueError(f"commands must be (A,), got {cmds.shape}")
     header = (
         _AO_FIXED.pack(AO_MAGIC, VERSION, int(telescope_id), int(counter), int(timestamp_ns), 2, 0)
-        + _descriptor(s_code, slopes.shape)
-        + _descriptor(c_code, cmds.shape)
+        + descriptor(s_code, slopes.shape)
+        + descriptor(c_code, cmds.shape)
     )
-    return [b"ao/" + name, header, _view(slopes), _view(cmds)]
+    return [b"ao/" + name, header, byte_view(slopes), byte_view(cmds)]
 
 
+@decoder_safety_net
 def decode_ao_frame(parts: Sequence[Any]) -> AOWireFrame:
     """Decode one prex-wire 1 AO telemetry message, without copying the arrays.
 
@@ -338,23 +247,13 @@ def decode_ao_frame(parts: Sequence[Any]) -> AOWireFrame:
     WireError
         On any malformed input, with its ``reason``; never any other exception.
     """
-    try:
-        return _decode_ao(parts)
-    except WireError:
-        raise
-    except Exception as exc:  # safety net: the contract is "only WireError escapes"
-        raise WireError("internal error", f"{type(exc).__name__}: {exc}") from exc
-
-
-def _decode_ao(parts: Sequence[Any]) -> AOWireFrame:
-    if isinstance(parts, (bytes, bytearray, memoryview, str)) or not hasattr(parts, "__len__"):
-        raise WireError("not bytes", "a multipart message is a sequence of byte buffers")
-    bufs = [_as_buffer(p) for p in parts]
+    require_parts(parts)
+    bufs = [as_buffer(p) for p in parts]
     if len(bufs) < 2:
         raise WireError("missing frames", f"{len(bufs)} of {_AO_PARTS}")
     telescope = _telescope_name(bufs[0], b"ao/")
     header = bufs[1]
-    version = _check_version(header, AO_MAGIC)
+    version = check_version(header, AO_MAGIC)
     if len(bufs) < _AO_PARTS:
         raise WireError("missing frames", f"{len(bufs)} of {_AO_PARTS}")
     if len(bufs) > _AO_PARTS:
@@ -366,18 +265,18 @@ def _decode_ao(parts: Sequence[Any]) -> AOWireFrame:
         raise WireError("bad header", f"n_arrays {n_arrays} != 2")
     if counter < 0:
         raise WireError("bad header", f"negative frame counter {counter}")
-    (s_desc, c_desc), end = _read_descriptors(header, _AO_FIXED.size, 2)
+    (s_desc, c_desc), end = read_descriptors(header, _AO_FIXED.size, 2)
     if end != len(header):
         raise WireError("bad header", f"{len(header) - end} trailing header bytes")
     (s_code, s_shape), (c_code, c_shape) = s_desc, c_desc
     if len(s_shape) != 3 or len(c_shape) != 1:
         raise WireError("bad header", f"ndim {len(s_shape)}, {len(c_shape)} != 3, 1")
-    if s_code not in _FLOAT_CODES or c_code not in _FLOAT_CODES:
+    if s_code not in FLOAT_CODES or c_code not in FLOAT_CODES:
         raise WireError("dtype", f"dtype codes {s_code}, {c_code}")
     if s_shape[0] != 2 or s_shape[1] != s_shape[2] or s_shape[1] < 1:
         raise WireError("shape mismatch", f"slopes {s_shape} not (2, N, N)")
-    slopes = _map(bufs[2], s_code, s_shape, "residual_slopes")
-    commands = _map(bufs[3], c_code, c_shape, "commands")
+    slopes = map_array(bufs[2], s_code, s_shape, "residual_slopes")
+    commands = map_array(bufs[3], c_code, c_shape, "commands")
     return AOWireFrame(telescope, telescope_id, counter, timestamp_ns, slopes, commands, version)
 
 
@@ -393,7 +292,8 @@ class AOFrameDecoder:
     which gives the reason, so the result and the `WireError` are always exactly
     `decode_ao_frame`'s.
 
-    Not thread-safe: one decoder per receive loop (`FrameLedger` holds one).
+    Not thread-safe: one decoder per receive loop (the RTC client gives each telescope's
+    `drivers.wire.ledger.MessageLedger` one).
     """
 
     __slots__ = ("_topic", "_head", "_tail", "_header_len", "_name", "_telescope_id", "_arrays")
@@ -435,12 +335,12 @@ class AOFrameDecoder:
         topic, header, slopes, commands = parts
         # Only parts whose len() is their byte count and whose buffer is those bytes, as
         # `_as_buffer` would see them; any other type takes the full path.
-        flat = _FLAT_TYPES
+        flat = FLAT_TYPES
         if type(topic) not in flat or type(header) not in flat or type(slopes) not in flat or type(commands) not in flat:
             return None
-        if _part_bytes(topic) != self._topic:
+        if part_bytes(topic) != self._topic:
             return None
-        raw = _part_bytes(header)
+        raw = part_bytes(header)
         if len(raw) != self._header_len or raw[:_COUNTER_AT] != self._head or raw[_COUNTER_AT + 16:] != self._tail:
             return None
         counter, timestamp_ns = _COUNTER_TIME.unpack_from(raw, _COUNTER_AT)
@@ -456,9 +356,9 @@ class AOFrameDecoder:
 
     def _remember(self, parts: Sequence[Any]) -> None:
         """Keep the layout of a message that `decode_ao_frame` has just accepted."""
-        bufs = [_as_buffer(p) for p in parts]
+        bufs = [as_buffer(p) for p in parts]
         raw = bufs[1].tobytes()
-        (s_desc, c_desc), _ = _read_descriptors(memoryview(raw), _AO_FIXED.size, 2)
+        (s_desc, c_desc), _ = read_descriptors(memoryview(raw), _AO_FIXED.size, 2)
         arrays = []
         for code, shape in (s_desc, c_desc):
             dtype = DTYPE_CODES[code]
@@ -488,7 +388,7 @@ def decode_static_request(request: Any) -> str:
         ``"bad request"`` unless the request is ``b"static <printable ASCII name>"``.
     """
     try:
-        raw = bytes(_as_buffer(request))
+        raw = bytes(as_buffer(request))
     except WireError:
         raise WireError("bad request", "not bytes") from None
     if not raw.startswith(b"static ") or len(raw) == 7 or not all(0x21 <= b <= 0x7E for b in raw[7:]):
@@ -528,11 +428,11 @@ def encode_static_reply(static: StaticData) -> list[bytes | memoryview]:
             STATIC_MAGIC, VERSION, int(static.telescope_id), int(static.loop_delay_frames),
             float(static.subap_pitch_m), float(static.frame_rate_hz), 2, len(units),
         )
-        + _descriptor(3, mask.shape)
-        + _descriptor(2, im.shape)
+        + descriptor(3, mask.shape)
+        + descriptor(2, im.shape)
         + units
     )
-    return [header, _view(mask), _view(im)]
+    return [header, byte_view(mask), byte_view(im)]
 
 
 def encode_error_reply(reason: str) -> list[bytes]:
@@ -540,6 +440,7 @@ def encode_error_reply(reason: str) -> list[bytes]:
     return [ERROR_MAGIC + _VERSION_AT.pack(VERSION) + reason.encode("utf-8")]
 
 
+@decoder_safety_net
 def decode_static_reply(parts: Sequence[Any]) -> StaticData:
     """Decode the static-data reply.
 
@@ -549,25 +450,15 @@ def decode_static_reply(parts: Sequence[Any]) -> StaticData:
         On any malformed reply; an error reply raises with reason ``"error reply"`` and
         the server's reason as detail. Never any other exception.
     """
-    try:
-        return _decode_static(parts)
-    except WireError:
-        raise
-    except Exception as exc:
-        raise WireError("internal error", f"{type(exc).__name__}: {exc}") from exc
-
-
-def _decode_static(parts: Sequence[Any]) -> StaticData:
-    if isinstance(parts, (bytes, bytearray, memoryview, str)) or not hasattr(parts, "__len__"):
-        raise WireError("not bytes", "a multipart message is a sequence of byte buffers")
-    bufs = [_as_buffer(p) for p in parts]
+    require_parts(parts)
+    bufs = [as_buffer(p) for p in parts]
     if not bufs:
         raise WireError("missing frames", "empty reply")
     header = bufs[0]
     if bytes(header[:4]) == ERROR_MAGIC:
-        _check_version(header, ERROR_MAGIC)
+        check_version(header, ERROR_MAGIC)
         raise WireError("error reply", bytes(header[6:]).decode("utf-8", "replace"))
-    _check_version(header, STATIC_MAGIC)
+    check_version(header, STATIC_MAGIC)
     if len(bufs) < _STATIC_PARTS:
         raise WireError("missing frames", f"{len(bufs)} of {_STATIC_PARTS}")
     if len(bufs) > _STATIC_PARTS:
@@ -577,7 +468,7 @@ def _decode_static(parts: Sequence[Any]) -> StaticData:
     _, _, tel_id, delay, pitch, rate, n_arrays, units_len = _STATIC_FIXED.unpack_from(header, 0)
     if n_arrays != 2:
         raise WireError("bad header", f"n_arrays {n_arrays} != 2")
-    (m_desc, i_desc), end = _read_descriptors(header, _STATIC_FIXED.size, 2)
+    (m_desc, i_desc), end = read_descriptors(header, _STATIC_FIXED.size, 2)
     if len(header) < end + units_len:
         raise WireError("truncated", "slope units string")
     if len(header) != end + units_len:
@@ -591,83 +482,10 @@ def _decode_static(parts: Sequence[Any]) -> StaticData:
         raise WireError("dtype", f"dtype codes {m_code}, {i_code} != 3, 2")
     if len(m_shape) != 2 or m_shape[0] != m_shape[1] or len(i_shape) != 2:
         raise WireError("shape mismatch", f"mask {m_shape}, IM {i_shape}")
-    mask = _map(bufs[1], 3, m_shape, "subap_mask")
-    im = _map(bufs[2], 2, i_shape, "interaction_matrix")
+    mask = map_array(bufs[1], 3, m_shape, "subap_mask")
+    im = map_array(bufs[2], 2, i_shape, "interaction_matrix")
     if mask.size and int(mask.max()) > 1:
         raise WireError("bad value", "mask values not in {0, 1}")
     if i_shape[0] != 2 * int(mask.sum()):
         raise WireError("shape mismatch", f"IM rows {i_shape[0]} != 2 x {int(mask.sum())} valid")
     return StaticData(tel_id, mask.astype(bool), im, pitch, rate, delay, units)
-
-
-# ---------------------------------------------------------------------------- ledger
-
-
-@dataclass
-class FrameLedger:
-    """Exact accounting of received messages: ``received == used + sum(dropped)``.
-
-    Owned by one receive loop (not thread-safe). Every message handed to `decode` is
-    counted exactly once: as used, or as dropped with its reason. A frame decoded but
-    rejected later by the stream logic (duplicate, stale, ...) is moved from used to
-    dropped with `reject`.
-
-    Attributes
-    ----------
-    received : int
-        Messages handed to `decode`.
-    decoded : int
-        Messages that decoded (used + rejected after decoding).
-    used : int
-        Frames passed on to the controller.
-    dropped : collections.Counter
-        Dropped messages by reason.
-    """
-
-    received: int = 0
-    decoded: int = 0
-    used: int = 0
-    dropped: Counter = field(default_factory=Counter)
-    # The stream's decoder (remembers the telescope's layout); not a counter.
-    _decoder: AOFrameDecoder = field(default_factory=AOFrameDecoder, repr=False, compare=False)
-
-    def decode(self, parts: Sequence[Any]) -> AOWireFrame | None:
-        """Decode and count one message; the frame, or None if it was dropped.
-
-        The decoding is `decode_ao_frame`'s (through an `AOFrameDecoder`, which skips the
-        re-validation of the stream's unchanging layout).
-        """
-        self.received += 1
-        try:
-            frame = self._decoder.decode(parts)
-        except WireError as exc:
-            self.dropped[exc.reason] += 1
-            return None
-        self.decoded += 1
-        self.used += 1
-        return frame
-
-    def drop(self, reason: str) -> None:
-        """Count a message dropped before decoding (e.g. a receive error), with its reason."""
-        self.received += 1
-        self.dropped[reason] += 1
-
-    def reject(self, reason: str) -> None:
-        """Move one decoded frame from used to dropped (stream reasons: duplicate, stale...)."""
-        if self.used < 1:
-            raise RuntimeError("reject() without a used frame")
-        self.used -= 1
-        self.dropped[reason] += 1
-
-    @property
-    def dropped_total(self) -> int:
-        """Sum of dropped messages over all reasons."""
-        return sum(self.dropped.values())
-
-    def is_exact(self) -> bool:
-        """True when ``received == used + sum(dropped)``."""
-        return self.received == self.used + self.dropped_total
-
-    def as_dict(self) -> dict[str, Any]:
-        """JSON-ready counters for the controller status message."""
-        return {"received": self.received, "used": self.used, "dropped": dict(self.dropped)}

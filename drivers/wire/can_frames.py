@@ -13,8 +13,6 @@ for ``can.Message`` and back; the python-can transport lives in the actuator bac
 
 from __future__ import annotations
 
-import enum
-import math
 import os
 import re
 from dataclasses import dataclass
@@ -23,14 +21,12 @@ from typing import Any, NamedTuple
 
 import cantools
 
-from drivers.wire.errors import WireError
+from drivers.wire.actuator_states import Command, ControllerState, DelayLineFault
+from drivers.wire.protocol import WireError, check_int, decoder_safety_net
 
 __all__ = [
     "DBC_RESOURCE",
     "crc8_sae_j1850",
-    "Command",
-    "ControllerState",
-    "DelayLineFault",
     "CanFrame",
     "SetpointFrame",
     "DelayLineStatus",
@@ -71,36 +67,6 @@ def _frame_crc(arbitration_id: int, payload: bytes) -> int:
     return crc8_sae_j1850(bytes((arbitration_id & 0xFF, arbitration_id >> 8)) + payload)
 
 
-class Command(enum.IntEnum):
-    """Setpoint frame command: track the setpoint, hold the position, go to the safe state."""
-
-    TRACK = 0
-    HOLD = 1
-    SAFE = 2
-
-
-class ControllerState(enum.IntEnum):
-    """Heartbeat state of the controller."""
-
-    RUNNING = 0
-    HOLD = 1
-    SHUTDOWN = 2
-
-
-class DelayLineFault(enum.IntFlag):
-    """Fault bits of the status frame (bit n = DBC bit 48 + n; same bits on ZeroMQ)."""
-
-    NONE = 0
-    STROKE_LIMIT = 1 << 0
-    SLEW_LIMIT = 1 << 1
-    BUS_ERROR = 1 << 2
-    WATCHDOG = 1 << 3
-    CHECKSUM = 1 << 4
-    SEQUENCE = 1 << 5
-    HOLD = 1 << 6
-    DRIVE = 1 << 7
-
-
 class CanFrame(NamedTuple):
     """A CAN frame ready for ``can.Message(arbitration_id=..., data=..., is_extended_id=False)``."""
 
@@ -129,11 +95,6 @@ class SetpointFrame:
     sequence: int
     command: Command
 
-    @property
-    def setpoint_m(self) -> float:
-        """Commanded optical path, m."""
-        return self.setpoint_nm * 1e-9
-
 
 @dataclass(frozen=True)
 class DelayLineStatus:
@@ -155,11 +116,6 @@ class DelayLineStatus:
     position_nm: int
     sequence_echo: int
     faults: DelayLineFault
-
-    @property
-    def position_m(self) -> float:
-        """Measured optical path, m."""
-        return self.position_nm * 1e-9
 
 
 @dataclass(frozen=True)
@@ -248,7 +204,7 @@ class SetpointCodec:
     # ------------------------------------------------------------------ setpoint
 
     def encode_setpoint(
-        self, line: int, setpoint_m: float, sequence: int, command: Command = Command.TRACK
+        self, line: int, setpoint_nm: int, sequence: int, command: Command = Command.TRACK
     ) -> CanFrame:
         """Encode a setpoint frame.
 
@@ -256,8 +212,8 @@ class SetpointCodec:
         ----------
         line : int
             Delay-line index (0-7).
-        setpoint_m : float
-            Commanded optical path, m; rounded to the nearest nm.
+        setpoint_nm : int
+            Commanded optical path, integer nm (the DBC signal ``Setpoint_nm``).
         sequence : int
             Controller sequence counter (>= 0); its low 8 bits are sent.
         command : Command
@@ -271,15 +227,11 @@ class SetpointCodec:
         Raises
         ------
         ValueError
-            Unknown line, non-finite setpoint, setpoint outside the DBC's 40-bit range,
-            negative sequence, unknown command.
+            Unknown line, a setpoint that is not an integer or outside the DBC's 40-bit
+            range, negative sequence, unknown command.
         """
-        if not math.isfinite(setpoint_m):
-            raise ValueError(f"setpoint {setpoint_m} m is not finite")
-        nm = round(setpoint_m * 1e9)
         low, high = self.setpoint_range_nm
-        if not low <= nm <= high:
-            raise ValueError(f"setpoint {setpoint_m} m outside the DBC range [{low}, {high}] nm")
+        nm = check_int(setpoint_nm, "setpoint_nm", low, high)
         if int(sequence) < 0:
             raise ValueError(f"sequence {sequence} is negative")
         return self._encode(
@@ -287,22 +239,18 @@ class SetpointCodec:
             {"Setpoint_nm": nm, "Sequence": int(sequence) & 0xFF, "Command": int(Command(command))},
         )
 
+    @decoder_safety_net
     def decode_setpoint(self, arbitration_id: int, data: bytes) -> SetpointFrame:
         """Decode a setpoint frame (checksum checked); `WireError` on any malformed frame."""
-        try:
-            line, v = self._decode(arbitration_id, data, "Setpoint")
-            if v["Command"] not in Command._value2member_map_:
-                raise WireError("bad value", f"command {v['Command']}")
-            return SetpointFrame(line, int(v["Setpoint_nm"]), int(v["Sequence"]), Command(v["Command"]))
-        except WireError:
-            raise
-        except Exception as exc:
-            raise WireError("internal error", f"{type(exc).__name__}: {exc}") from None
+        line, v = self._decode(arbitration_id, data, "Setpoint")
+        if v["Command"] not in Command._value2member_map_:
+            raise WireError("bad value", f"command {v['Command']}")
+        return SetpointFrame(line, int(v["Setpoint_nm"]), int(v["Sequence"]), Command(v["Command"]))
 
     # ------------------------------------------------------------------ status
 
     def encode_status(
-        self, line: int, position_m: float, sequence_echo: int, faults: DelayLineFault = DelayLineFault.NONE
+        self, line: int, position_nm: int, sequence_echo: int, faults: DelayLineFault = DelayLineFault.NONE
     ) -> CanFrame:
         """Encode a status frame (as a node or its emulator sends it).
 
@@ -310,8 +258,8 @@ class SetpointCodec:
         ----------
         line : int
             Delay-line index.
-        position_m : float
-            Measured optical path, m; rounded to the nearest nm.
+        position_nm : int
+            Measured optical path, integer nm (the DBC signal ``Position_nm``).
         sequence_echo : int
             Sequence of the last applied setpoint (low 8 bits sent).
         faults : DelayLineFault
@@ -320,15 +268,17 @@ class SetpointCodec:
         Raises
         ------
         ValueError
-            Unknown line, non-finite or out-of-range position.
+            Unknown line, a position that is not an integer or outside the DBC's range.
         """
-        if not math.isfinite(position_m):
-            raise ValueError(f"position {position_m} m is not finite")
+        message = self._message("Status", line)
+        signal = message.get_signal_by_name("Position_nm")
+        nm = check_int(position_nm, "position_nm", int(signal.minimum), int(signal.maximum))
         bits = int(DelayLineFault(faults))
-        values = {"Position_nm": round(position_m * 1e9), "SequenceEcho": int(sequence_echo) & 0xFF}
+        values = {"Position_nm": nm, "SequenceEcho": int(sequence_echo) & 0xFF}
         values.update({name: (bits >> i) & 1 for i, name in enumerate(_FAULT_SIGNALS)})
-        return self._encode(self._message("Status", line), values)
+        return self._encode(message, values)
 
+    @decoder_safety_net
     def decode_status(self, arbitration_id: int, data: bytes) -> DelayLineStatus:
         """Decode a status frame (checksum checked).
 
@@ -348,14 +298,9 @@ class SetpointCodec:
         WireError
             On any malformed frame, with its reason; never any other exception.
         """
-        try:
-            line, v = self._decode(arbitration_id, data, "Status")
-            bits = sum(int(v[name]) << i for i, name in enumerate(_FAULT_SIGNALS))
-            return DelayLineStatus(line, int(v["Position_nm"]), int(v["SequenceEcho"]), DelayLineFault(bits))
-        except WireError:
-            raise
-        except Exception as exc:
-            raise WireError("internal error", f"{type(exc).__name__}: {exc}") from None
+        line, v = self._decode(arbitration_id, data, "Status")
+        bits = sum(int(v[name]) << i for i, name in enumerate(_FAULT_SIGNALS))
+        return DelayLineStatus(line, int(v["Position_nm"]), int(v["SequenceEcho"]), DelayLineFault(bits))
 
     # ------------------------------------------------------------------ heartbeat
 
@@ -368,17 +313,13 @@ class SetpointCodec:
             {"Counter": int(counter) & 0xFF, "State": int(ControllerState(state))},
         )
 
+    @decoder_safety_net
     def decode_heartbeat(self, arbitration_id: int, data: bytes) -> Heartbeat:
         """Decode a heartbeat (checksum checked); `WireError` on any malformed frame."""
-        try:
-            line, v = self._decode(arbitration_id, data, "Heartbeat")
-            if v["State"] not in ControllerState._value2member_map_:
-                raise WireError("bad value", f"state {v['State']}")
-            return Heartbeat(line, int(v["Counter"]), ControllerState(v["State"]))
-        except WireError:
-            raise
-        except Exception as exc:
-            raise WireError("internal error", f"{type(exc).__name__}: {exc}") from None
+        line, v = self._decode(arbitration_id, data, "Heartbeat")
+        if v["State"] not in ControllerState._value2member_map_:
+            raise WireError("bad value", f"state {v['State']}")
+        return Heartbeat(line, int(v["Counter"]), ControllerState(v["State"]))
 
     def frame_kind(self, arbitration_id: int) -> tuple[str, int] | None:
         """``("Setpoint" | "Status" | "Heartbeat", line)`` for a known id, else None."""

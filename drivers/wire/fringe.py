@@ -7,7 +7,8 @@ One fringe-tracker exposure travels as two ZeroMQ frames::
 with the payload a fixed little-endian struct ``"<4sHHqq"`` (magic ``b"PRXF"``, version 1,
 uint16 number of baselines B, int64 exposure counter, int64 timestamp of the exposure's end
 in ns) followed by B float64 residual OPDs in metres, baselines in the order of the pairs
-(i < j) of the configured telescopes. A new topic, so prex-wire stays at version 1.
+(i < j) of the configured telescopes. A new topic, so prex-wire stays at version 1; the
+general checks (parts, magic, version) are `drivers.wire.protocol`'s.
 
 Nothing here opens a socket: the transport lives in the RTC client and emulator.
 """
@@ -21,10 +22,14 @@ from typing import Any
 
 import numpy as np
 
-# The buffer and magic/version checks are the protocol's shared rules ("General rules"):
-# reusing them keeps every prex-wire decoder checking in the same order.
-from drivers.wire.ao import VERSION, _as_buffer, _check_version
-from drivers.wire.errors import WireError
+from drivers.wire.protocol import (
+    VERSION,
+    WireError,
+    as_buffer,
+    check_version,
+    decoder_safety_net,
+    require_parts,
+)
 
 __all__ = [
     "FT_TOPIC",
@@ -101,6 +106,7 @@ def encode_fringe_measurement(counter: int, timestamp_ns: int, opd_m: Any) -> li
     return [FT_TOPIC, header + opd.tobytes()]
 
 
+@decoder_safety_net
 def decode_fringe_measurement(parts: Sequence[Any]) -> FringeWireMeasurement:
     """Decode one fringe-tracker message, without copying the OPDs.
 
@@ -125,24 +131,14 @@ def decode_fringe_measurement(parts: Sequence[Any]) -> FringeWireMeasurement:
     WireError
         On any malformed input, with its ``reason``; never any other exception.
     """
-    try:
-        return _decode(parts)
-    except WireError:
-        raise
-    except Exception as exc:  # safety net: the contract is "only WireError escapes"
-        raise WireError("internal error", f"{type(exc).__name__}: {exc}") from exc
-
-
-def _decode(parts: Sequence[Any]) -> FringeWireMeasurement:
-    if isinstance(parts, (bytes, bytearray, memoryview, str)) or not hasattr(parts, "__len__"):
-        raise WireError("not bytes", "a multipart message is a sequence of byte buffers")
-    bufs = [_as_buffer(p) for p in parts]
+    require_parts(parts)
+    bufs = [as_buffer(p) for p in parts]
     if len(bufs) < _FT_PARTS:
         raise WireError("missing frames", f"{len(bufs)} of {_FT_PARTS}")
     if bytes(bufs[0]) != FT_TOPIC:
         raise WireError("bad topic", repr(bytes(bufs[0][:40])))
     payload = bufs[1]
-    _check_version(payload, FT_MAGIC)
+    check_version(payload, FT_MAGIC)
     if len(bufs) > _FT_PARTS:
         raise WireError("extra frames", f"{len(bufs)} of {_FT_PARTS}")
     if len(payload) < _FT_FIXED.size:

@@ -23,8 +23,8 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from drivers.wire.can_frames import Command, ControllerState, DelayLineFault
-from drivers.actuators.base import MessageLedger
+from drivers.wire.actuator_states import Command, ControllerState, DelayLineFault
+from drivers.wire.ledger import MessageLedger
 
 __all__ = ["NO_TIMESTAMP", "CommandReceipts", "DelayLineNode", "DelayLineNodeGroup", "NodeStatus", "ReceiptBatch"]
 
@@ -62,6 +62,19 @@ class NodeStatus:
     sequence_echo: int
     position_m: float
     faults: DelayLineFault
+
+    @property
+    def position_nm(self) -> int:
+        """Measured optical path rounded to the nearest nm: what both links carry.
+
+        Raises
+        ------
+        ValueError
+            If the position is not finite (no integer can carry it).
+        """
+        if not math.isfinite(self.position_m):
+            raise ValueError(f"position {self.position_m} m is not finite")
+        return round(self.position_m * 1e9)
 
 
 def _positive(value: float, name: str, unit: str) -> float:

@@ -121,7 +121,7 @@ class CanDelayLineNode(DelayLineNodeGroup):
                 node.on_bad_frame(exc.reason)
 
     def _send_status(self, status: NodeStatus, now_s: float) -> bool:
-        frame = self.codec.encode_status(status.line, status.position_m, status.sequence_echo, status.faults)
+        frame = self.codec.encode_status(status.line, status.position_nm, status.sequence_echo, status.faults)
         try:
             self.bus.send(can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False))
         except can.CanError:

@@ -121,7 +121,7 @@ class ZmqDelayLineNode(DelayLineNodeGroup):
 
     def _send_status(self, status: NodeStatus, now_s: float) -> bool:
         parts = encode_status(
-            status.line, status.sequence_echo, int(self._clock_ns()), round(status.position_m * 1e9), status.faults)
+            status.line, status.sequence_echo, int(self._clock_ns()), status.position_nm, status.faults)
         try:
             self._pub.send_multipart(parts, zmq.NOBLOCK)
         except zmq.ZMQError:

@@ -49,7 +49,7 @@ from typing import Any, Literal
 import numpy as np
 import zmq
 
-from drivers.wire.can_frames import Command
+from drivers.wire.actuator_states import Command
 from drivers.zmq_security import LinkSecurity
 from hil_sim.nodes.delay_line_node import ReceiptBatch
 from hil_sim.plant import HILPlant

@@ -19,7 +19,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers.wire.can_frames import Command, DelayLineFault, SetpointCodec
+from drivers.wire.actuator_states import Command, DelayLineFault
+from drivers.wire.can_frames import SetpointCodec
 from drivers.actuators import BACKENDS, open_actuator
 from drivers.actuators.base import ActuatorBackend
 from hil_sim.nodes.delay_line_node_can import CanDelayLineNode

@@ -18,7 +18,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.wire.can_frames import Command, DelayLineFault
+from drivers.wire.actuator_states import Command, DelayLineFault
 from drivers.wire.actuator import (
     decode_command,
     decode_status,

@@ -8,7 +8,7 @@ import can
 import numpy as np
 import pytest
 
-from drivers.wire.can_frames import Command, ControllerState, DelayLineFault
+from drivers.wire.actuator_states import Command, ControllerState, DelayLineFault
 from drivers.actuators import open_actuator
 from hil_sim.faults.can_bus import FaultyBus
 from hil_sim.nodes.delay_line_node import DelayLineNode

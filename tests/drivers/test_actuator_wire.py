@@ -12,14 +12,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers.wire.can_frames import Command, DelayLineFault
+from drivers.wire.actuator_states import Command, DelayLineFault
 from drivers.wire.actuator import (
     decode_command,
     decode_status,
     encode_command,
     encode_status,
 )
-from drivers.actuators.base import MessageLedger
+from drivers.wire.ledger import MessageLedger
 from drivers.wire.errors import WireError
 
 FAST = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])

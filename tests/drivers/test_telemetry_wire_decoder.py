@@ -1,4 +1,4 @@
-"""The stream decoder (`AOFrameDecoder`, used by `FrameLedger`) agrees with `decode_ao_frame`.
+"""The stream decoder (`AOFrameDecoder`, used by the RTC client's `MessageLedger`) agrees with `decode_ao_frame`.
 
 The decoder skips re-validating a telescope's unchanging layout once a message has passed
 every check; these tests hold it to the full decoder's result and reason on valid streams,
@@ -15,11 +15,11 @@ from hypothesis import strategies as st
 
 from drivers.wire.ao import (
     AOFrameDecoder,
-    FrameLedger,
     WireError,
     decode_ao_frame,
     encode_ao_frame,
 )
+from drivers.wire.ledger import MessageLedger
 
 
 def message(counter: int, *, n: int = 4, a: int = 6, dtype=np.float32, telescope: str = "U1",
@@ -123,7 +123,7 @@ def test_random_byte_changes_decode_as_decode_ao_frame(part, position, value, cu
 
 
 def test_ledger_counts_through_the_stream_decoder_exactly():
-    ledger = FrameLedger()
+    ledger = MessageLedger(AOFrameDecoder().decode)
     good = [message(c) for c in range(1, 6)]
     bad = [message(6)[:3], [b"ao/U1", b"PRXT", b"", b""], message(7)[:2] + [b"", b"", b""]]
     for parts in good[:2] + bad + good[2:]:

@@ -17,15 +17,10 @@ import zmq
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers.wire.can_frames import (
-    Command,
-    ControllerState,
-    DelayLineFault,
-    SetpointCodec,
-    crc8_sae_j1850,
-)
+from drivers.wire.actuator_states import Command, ControllerState, DelayLineFault
+from drivers.wire.can_frames import SetpointCodec, crc8_sae_j1850
 from drivers.wire.ao import (
-    FrameLedger,
+    AOFrameDecoder,
     StaticData,
     WireError,
     decode_ao_frame,
@@ -36,6 +31,7 @@ from drivers.wire.ao import (
     encode_static_reply,
     encode_static_request,
 )
+from drivers.wire.ledger import MessageLedger
 
 FAST = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 REASONS = {
@@ -220,7 +216,7 @@ def test_each_documented_drop_reason_and_the_ledger():
         "dtype": [good[0], bytes(bad_dtype), good[2], good[3]],
         "shape mismatch": [good[0], good[1], good[2][:-1], good[3]],
     }
-    ledger = FrameLedger()
+    ledger = MessageLedger(AOFrameDecoder().decode)
     assert ledger.decode(good) is not None
     for reason, parts in cases.items():
         with pytest.raises(WireError) as err:
@@ -241,7 +237,7 @@ part = st.one_of(st.binary(max_size=64), st.sampled_from([b"ao/UT1", b"PRXT", b"
 @FAST
 @given(st.one_of(st.lists(part, max_size=6), st.none(), st.integers(), st.binary(), st.text()))
 def test_random_messages_only_raise_wire_error_and_are_counted(parts):
-    ledger = FrameLedger()
+    ledger = MessageLedger(AOFrameDecoder().decode)
     try:
         decode_ao_frame(parts)
     except WireError as exc:
@@ -300,7 +296,7 @@ def test_mutated_messages_are_dropped_with_their_reason(parts, data):
     else:  # append to a part
         mutated[index] = parts[index] + data.draw(st.binary(min_size=1, max_size=16))
         expected = None if index == 0 else REASONS  # a longer printable name is valid
-    ledger = FrameLedger()
+    ledger = MessageLedger(AOFrameDecoder().decode)
     frame = ledger.decode(mutated)
     assert ledger.is_exact() and ledger.received == 1
     if expected is not None:
@@ -336,7 +332,7 @@ def test_crc8_check_value():
 
 @pytest.mark.parametrize("setpoint_m", [0.0, 1e-9, -1e-9, 12.345678912, -60.0, 549.7])
 def test_setpoint_round_trip_through_cantools(codec, setpoint_m):
-    arb, data = codec.encode_setpoint(2, setpoint_m, 300, Command.TRACK)
+    arb, data = codec.encode_setpoint(2, round(setpoint_m * 1e9), 300, Command.TRACK)
     assert arb == 0x202 and len(data) == 8
     raw = codec.db.decode_message(arb, data, decode_choices=False)  # plain cantools agrees
     assert raw["Setpoint_nm"] == round(setpoint_m * 1e9) and raw["Sequence"] == 300 & 0xFF
@@ -348,17 +344,17 @@ def test_setpoint_round_trip_through_cantools(codec, setpoint_m):
 @pytest.mark.parametrize("setpoint_m", [550.0, -550.0, float("nan"), float("inf")])
 def test_setpoint_outside_the_dbc_range_is_refused_not_wrapped(codec, setpoint_m):
     with pytest.raises(ValueError):
-        codec.encode_setpoint(0, setpoint_m, 0)
+        codec.encode_setpoint(0, setpoint_m * 1e9, 0)
 
 
 def test_unknown_line_is_refused(codec):
     with pytest.raises(ValueError):
-        codec.encode_setpoint(8, 0.0, 0)
+        codec.encode_setpoint(8, 0, 0)
 
 
 def test_status_and_heartbeat_round_trip(codec):
     faults = DelayLineFault.STROKE_LIMIT | DelayLineFault.WATCHDOG | DelayLineFault.DRIVE
-    status = codec.decode_status(*codec.encode_status(7, -1.5e-6, 258, faults))
+    status = codec.decode_status(*codec.encode_status(7, -1500, 258, faults))
     assert (status.line, status.position_nm, status.sequence_echo, status.faults) == (7, -1500, 2, faults)
     beat = codec.decode_heartbeat(*codec.encode_heartbeat(1, 513, ControllerState.HOLD))
     assert (beat.line, beat.counter, beat.state) == (1, 1, ControllerState.HOLD)
@@ -369,8 +365,8 @@ def test_status_and_heartbeat_round_trip(codec):
 def test_any_single_bit_error_fails_the_checksum(bit, kind):
     codec = SetpointCodec()
     arb, data = {
-        "setpoint": lambda: codec.encode_setpoint(4, 3.25, 17),
-        "status": lambda: codec.encode_status(4, 3.25, 17, DelayLineFault.HOLD),
+        "setpoint": lambda: codec.encode_setpoint(4, 3_250_000_000, 17),
+        "status": lambda: codec.encode_status(4, 3_250_000_000, 17, DelayLineFault.HOLD),
         "heartbeat": lambda: codec.encode_heartbeat(4, 17),
     }[kind]()
     bit %= 8 * len(data)
@@ -384,12 +380,12 @@ def test_any_single_bit_error_fails_the_checksum(bit, kind):
 
 
 def test_a_frame_under_another_lines_id_fails_the_checksum(codec):
-    arb, data = codec.encode_status(1, 0.0, 0)
+    arb, data = codec.encode_status(1, 0, 0)
     with pytest.raises(WireError) as err:
         codec.decode_status(arb + 1, data)
     assert err.value.reason == "checksum"
     with pytest.raises(WireError) as err:
-        codec.decode_status(0x201, codec.encode_setpoint(1, 0.0, 0).data)
+        codec.decode_status(0x201, codec.encode_setpoint(1, 0, 0).data)
     assert err.value.reason == "wrong frame"
 
 
@@ -433,14 +429,14 @@ def test_setpoint_over_a_python_can_virtual_bus(codec):
     controller = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     node = can.Bus(interface="virtual", channel=channel)
     try:
-        arb, data = codec.encode_setpoint(3, -2.5e-3, 1234, Command.HOLD)
+        arb, data = codec.encode_setpoint(3, -2_500_000, 1234, Command.HOLD)
         controller.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
         message = node.recv(timeout=1.0)
         assert message is not None
         frame = codec.decode_setpoint(message.arbitration_id, message.data)
         assert (frame.line, frame.setpoint_nm, frame.sequence, frame.command) == (
             3, -2_500_000, 1234 & 0xFF, Command.HOLD)
-        reply = codec.encode_status(3, frame.setpoint_m, frame.sequence, DelayLineFault.HOLD)
+        reply = codec.encode_status(3, frame.setpoint_nm, frame.sequence, DelayLineFault.HOLD)
         node.send(can.Message(arbitration_id=reply.arbitration_id, data=reply.data, is_extended_id=False))
         answer = controller.recv(timeout=1.0)
         status = codec.decode_status(answer.arbitration_id, answer.data)

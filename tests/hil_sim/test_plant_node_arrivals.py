@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 import zmq
 
-from drivers.wire.can_frames import Command, SetpointCodec
+from drivers.wire.actuator_states import Command
+from drivers.wire.can_frames import SetpointCodec
 from drivers.wire.actuator import encode_command
 from drivers.wire.ao import decode_ao_frame
 from hil_sim.nodes.delay_line_node import NO_TIMESTAMP, CommandReceipts, ReceiptBatch
@@ -92,7 +93,7 @@ class ScriptedController(threading.Thread):
         if self.transport == "zmq":
             self._pub.send_multipart(encode_command(line, seq & 0xFFFFFFFF, stamp, 1000 * line, command))
         else:
-            f = self._codec.encode_setpoint(line, 1e-6 * line, seq, command)
+            f = self._codec.encode_setpoint(line, 1000 * line, seq, command)
             self._bus.send(can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False))
         if frame is not None:
             self.sent.append((frame, line, seq, stamp, stamp))
