@@ -24,13 +24,18 @@ telescope, and keeps the ledgers exact: for each telescope
 
 A frame counts as ``used`` once accepted; it stays used when its set is delivered and moves
 to dropped if its set is abandoned. Frames waiting in a pending set are in ``used``.
+
+Residual slopes are delivered in m/m: the client converts them on receipt (docs/protocol.md
+section 2) with the factor of the unit the telescope's static data declares
+(`drivers.slope_units`), learnt by `fetch_static`. Slopes in pixels need the WFS pixel
+scale, which the static data does not carry: it is the ``pixel_scale_arcsec`` argument.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import zmq
@@ -48,6 +53,7 @@ from drivers.wire.ao import (
     decode_static_reply,
     encode_static_request,
 )
+from drivers.slope_units import slope_unit_factor
 from drivers.wire.ledger import MessageLedger
 from drivers.zmq_security import LinkSecurity, secure_client
 
@@ -77,8 +83,9 @@ class FrameSet:
     frame_counter : int
         The common AO frame counter.
     frames : dict of str to AOWireFrame
-        One frame per configured telescope, in configuration order. The arrays are
-        read-only views on the received ZeroMQ buffers (no copy); numpy keeps those
+        One frame per configured telescope, in configuration order, residual slopes in
+        m/m. The arrays are read-only views on the received ZeroMQ buffers (no copy;
+        slopes sent in another unit than rad are a converted copy); numpy keeps those
         buffers alive, so they stay valid as long as they are referenced.
     timestamp_ns : int
         The latest of the frames' timestamps, ns.
@@ -129,6 +136,9 @@ class RTCClient:
         A counter this far or further below the last accepted one of its telescope is an
         RTC restart whatever its timestamp: ZeroMQ never reorders that far (1 s at 1 kHz),
         and an RTC whose clock is not UTC (an emulator on simulated time) still restarts.
+    pixel_scale_arcsec : float, optional
+        WFS detector pixel scale, arcsec per pixel: needed only if the RTC's static data
+        declares slopes in pixels (`fetch_static` raises `RTCLinkError` without it).
 
     Attributes
     ----------
@@ -165,6 +175,7 @@ class RTCClient:
         max_pending_sets: int = 64,
         receive_queue_messages: int = 20_000,
         restart_frames: int = 1000,
+        pixel_scale_arcsec: float | None = None,
     ) -> None:
         names = list(telescopes)
         if not names:
@@ -188,6 +199,7 @@ class RTCClient:
         if isinstance(restart_frames, bool) or int(restart_frames) < 2:
             raise ValueError(f"restart_frames must be >= 2 frames, got {restart_frames!r}")
         self.restart_frames = int(restart_frames)
+        self.pixel_scale_arcsec = pixel_scale_arcsec
         self.telescopes = tuple(names)
         #: Baselines of the FT messages: the pairs (i < j) of the telescopes.
         self.n_baselines = len(names) * (len(names) - 1) // 2
@@ -206,6 +218,8 @@ class RTCClient:
         self.ledgers[OTHER_TOPICS] = MessageLedger()
         self.ledgers[FRINGE_TRACKER] = MessageLedger()
         self.gaps: dict[str, int] = {name: 0 for name in names}
+        # Factor of each telescope's slopes to m/m, from its static data (1 until fetched).
+        self._slope_factor: dict[str, float] = {name: 1.0 for name in names}
         self._by_topic = {_AO_PREFIX + name.encode("ascii"): name for name in names}
         self._last: dict[str, int | None] = {name: None for name in names}
         self._last_ns: dict[str, int] = {name: 0 for name in names}
@@ -322,14 +336,17 @@ class RTCClient:
         Returns
         -------
         StaticData
+            As the RTC sent it (interaction matrix and ``slope_units`` unchanged); from now
+            on the telescope's residual slopes are converted from ``slope_units`` to m/m.
 
         Raises
         ------
         ValueError
             If the telescope is not configured.
         RTCLinkError
-            After ``request_retries`` timeouts, on an error reply (with the RTC's reason)
-            or on a malformed reply, naming the endpoint and the telescope.
+            After ``request_retries`` timeouts, on an error reply (with the RTC's reason),
+            on a malformed reply, or for slope units that cannot be converted (unknown, or
+            pixels without ``pixel_scale_arcsec``), naming the endpoint and the telescope.
         """
         if telescope not in self._last:
             raise ValueError(f"telescope {telescope!r} is not configured ({', '.join(self.telescopes)})")
@@ -340,12 +357,19 @@ class RTCClient:
             if req.poll(int(self.request_timeout_s * 1000)):
                 parts = req.recv_multipart(copy=False)
                 try:
-                    return decode_static_reply(parts)
+                    static = decode_static_reply(parts)
                 except WireError as exc:
                     what = "error reply" if exc.reason == "error reply" else f"malformed reply ({exc.reason})"
                     raise RTCLinkError(
                         f"static data of {telescope!r} from {self.static_endpoint}: {what}: {exc.detail}"
                     ) from exc
+                try:
+                    self._slope_factor[telescope] = slope_unit_factor(static.slope_units, self.pixel_scale_arcsec)
+                except ValueError as exc:
+                    raise RTCLinkError(
+                        f"static data of {telescope!r} from {self.static_endpoint}: slope units: {exc}"
+                    ) from exc
+                return static
             self._drop_req()
         raise RTCLinkError(
             f"static data of {telescope!r}: no reply from {self.static_endpoint} "
@@ -427,7 +451,12 @@ class RTCClient:
         name = self._by_topic.get(topic)
         if name is not None:
             frame = self.ledgers[name].decode(parts)
-            return None if frame is None else self._assemble(name, frame)
+            if frame is None:
+                return None
+            factor = self._slope_factor[name]
+            if factor != 1.0:  # m/m on the wire (rad) needs no copy
+                frame = replace(frame, residual_slopes=frame.residual_slopes * factor)
+            return self._assemble(name, frame)
         if topic == FT_TOPIC:
             return self._fringe(parts)
         other = self.ledgers[OTHER_TOPICS]

@@ -3,7 +3,7 @@
 ESO's AO systems record a folder of FITS files per data set; ``aotpy.translators``
 turn each into an AOT `aotpy.AOSystem`. This module recognises such a folder, runs the
 translator, completes the system with what the recording does not carry (below), and
-builds the `drivers.files.record.TelemetryRecord` with `drivers.files.aot`'s
+builds the `drivers.files.record.TelemetryRecord` with `drivers.files.aot_read`'s
 mapping. The site monitor's wind, which the translator keeps as the AtmosphericParameters
 ``ESO ASM (Astronomical Site Monitor)`` (header ``ESO TEL AMBI WINDSP`` in m/s and
 ``ESO TEL AMBI WINDDIR`` in degrees, the direction the wind blows *from*, North through
@@ -51,7 +51,7 @@ so that it is complete as AOT. The record is named ``AT<n>`` after ``TELESCOP``
 
 r0 comes from CIAO's own ``ESO AOS ATM SEEING``, and from the site monitor's seeing for
 GPAO and NAOMI. The completions are set on the translated system too, so that writing it
-as AOT (with P-REx's estimates, `drivers.files.aot.write_aosystem`) gives a file that
+as AOT (with P-REx's estimates, `drivers.files.aot_write.write_aosystem`) gives a file that
 reads back alone.
 """
 
@@ -68,7 +68,9 @@ from typing import Any
 
 import numpy as np
 
-from drivers.files.aot import SITE_MONITOR_UID, aot_subaperture_mask, record_from_aosystem
+from drivers.files.aot_mapping import SITE_MONITOR_UID, aot_subaperture_mask
+from drivers.files.aot_read import record_from_aosystem
+from drivers.slope_units import ARCSEC_RAD
 from drivers.files.record import TelemetryRecord
 
 __all__ = [
@@ -87,7 +89,6 @@ __all__ = [
 #: UID aotpy's ESO translators give the site monitor's AtmosphericParameters.
 
 
-_ARCSEC_RAD = math.pi / 648000.0
 _GPAO_FOLDER = re.compile(r".*\d{8}T\d{6}-(?P<pipeline>.*)LoopRecorder")
 
 
@@ -317,7 +318,7 @@ def _complete_pupil(system, instrument: EsoInstrument, pixel_scale_arcsec: float
     wfs.wavelength = instrument.wavelength_m
     if wfs.detector is None:
         wfs.detector = aotpy.Detector("WFS detector")
-    wfs.detector.pixel_scale = pixel_scale_arcsec * _ARCSEC_RAD
+    wfs.detector.pixel_scale = pixel_scale_arcsec * ARCSEC_RAD
 
 
 def _complete_ciao(system, path: Path, instrument: EsoInstrument, pixel_scale_arcsec: float,

@@ -56,7 +56,7 @@ def read_telemetry(path: str | os.PathLike) -> TelemetryRecord:
 
         return read_npz(path)
     if head == _FITS_MAGIC:
-        from drivers.files.aot import read_aot
+        from drivers.files.aot_read import read_aot
 
         return read_aot(path)
     raise ValueError(
@@ -95,7 +95,7 @@ class TelemetrySource:
     def aosystem(self):
         """The AOT system of this source: as read, as translated, or built from an NPZ record."""
         if self.system is None:
-            from drivers.files.aot import build_aosystem
+            from drivers.files.aot_write import build_aosystem
 
             self.system = build_aosystem(self.record)
         return self.system
@@ -149,7 +149,7 @@ def read_telemetry_source(path: str | os.PathLike) -> TelemetrySource:
     kind = telemetry_kind(path)
     if kind == "aot":
         from drivers.files.eso import site_wind_of
-        from drivers.files.aot import read_aosystem, record_from_aosystem
+        from drivers.files.aot_read import read_aosystem, record_from_aosystem
 
         system = read_aosystem(path)
         speed, origin = site_wind_of(system)

@@ -1,7 +1,7 @@
 """One telescope's AO telemetry recording, in SI units, as the file readers hand it over.
 
-A `TelemetryRecord` is what `drivers.files.npz` and `drivers.files.aot` read and
-write. It holds arrays only and checks them once, on construction, against the conventions
+A `TelemetryRecord` is what `drivers.files.npz`, `drivers.files.aot_read` and
+`drivers.files.aot_write` read and write. It holds arrays only and checks them once, on construction, against the conventions
 of DESIGN.md:
 
 - slopes are OPD gradients in m/m (= radians of wavefront tilt), shaped ``(T, 2, N, N)``,

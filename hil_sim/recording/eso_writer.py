@@ -318,7 +318,7 @@ def write_ciao_recording(
         through East. Default: the lowest layer's wind, its direction turned by 180 deg
         and by ``sky_rotation_deg``.
     sky_rotation_deg : float
-        WFS +x axis to North-through-East, deg (as in `drivers.files.aot`).
+        WFS +x axis to North-through-East, deg (as in `drivers.files.aot_mapping`).
     start_unix_s : float
         UTC time of the first frame, s since 1970.
     overwrite : bool

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.files.aot import write_aot
+from drivers.files.aot_write import write_aot
 from drivers.files.npz import write_npz
 from drivers.files.record import TelemetryRecord
 from hil_sim.plant import HILPlant, PlantStep

@@ -539,6 +539,10 @@ class LinksConfig:
         controller to subscribe and reach every delay line, and the controller for the plant,
         s. On a fresh install numba compiles the controller's kernels before its first
         command (measured 21 s on a 2-core VM), so this is generous.
+    rtc_pixel_scale_arcsec : float or None
+        WFS detector pixel scale of the RTC's slopes, arcsec per pixel: the RTC client
+        converts slopes in pixels to m/m with it (the static data carries no pixel scale);
+        needed only when the RTC declares ``slope_units = "pixel"``.
     """
 
     telemetry_endpoint: str = "ipc:///tmp/prex-rtc-telemetry"
@@ -559,6 +563,7 @@ class LinksConfig:
     security: SecurityConfig = field(default_factory=SecurityConfig)
     busy_poll: bool = False
     start_timeout_s: float = _bounded(1.0, 3600.0, default=120.0)
+    rtc_pixel_scale_arcsec: float | None = _positive(default=None)
 
     def check(self, path: str) -> None:
         if self.actuator not in ACTUATOR_BACKENDS:

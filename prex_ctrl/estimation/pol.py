@@ -1,4 +1,4 @@
-"""Pseudo-open-loop slopes, the edge unit conversion and the global tip/tilt.
+"""Pseudo-open-loop slopes and the global tip/tilt (slopes arrive in m/m: the drivers convert them).
 
 Perera et al. (2021), sec. 2, eq. 1: closed-loop residual slopes plus the
 slopes the mirror commands in use during the exposure produce,
@@ -33,17 +33,13 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = [
     "ARCSEC_RAD",
     "INITIAL_POLICIES",
-    "SLOPE_UNITS",
     "PolSlopeReconstructor",
     "pol_slopes_batch",
-    "slopes_to_m_per_m",
     "tip_tilt",
 ]
 
 #: One arcsecond in radians.
 ARCSEC_RAD = math.pi / (180.0 * 3600.0)
-#: Units :func:`slopes_to_m_per_m` accepts.
-SLOPE_UNITS = ("m/m", "rad", "arcsec", "pixel")
 #: What stands in for V[n - k] while n < k.
 INITIAL_POLICIES = ("first", "zeros", "nan")
 
@@ -266,46 +262,7 @@ def pol_slopes_batch(
     return out
 
 
-# --------------------------------------------------------------------------- units and tip/tilt
-
-
-def slopes_to_m_per_m(
-    values: ArrayLike, unit: Literal["m/m", "rad", "arcsec", "pixel"], pixel_scale_arcsec: float | None = None
-) -> NDArray[np.float64]:
-    """Convert slopes to OPD gradients in m/m, once, at the edge (driver or file reader).
-
-    An OPD gradient in m/m is the wavefront tilt in radians, i.e. the spot
-    displacement angle on the sky.
-
-    Parameters
-    ----------
-    values : array_like
-        Slopes in ``unit``; NaN stays NaN.
-    unit : {"m/m", "rad", "arcsec", "pixel"}
-        "pixel": detector pixels of ``pixel_scale_arcsec`` (CIAO: 0.5"/pixel).
-    pixel_scale_arcsec : float, optional
-        Required for "pixel", arcsec per pixel.
-
-    Returns
-    -------
-    ndarray of float64
-        Slopes in m/m (a new array).
-    """
-    arr = _real_array("values", values)
-    if unit in ("m/m", "rad"):
-        factor = 1.0
-    elif unit == "arcsec":
-        factor = ARCSEC_RAD
-    elif unit == "pixel":
-        if pixel_scale_arcsec is None:
-            raise ValueError("pixel_scale_arcsec: required to convert slopes in pixels")
-        scale = float(pixel_scale_arcsec)
-        if not (scale > 0 and math.isfinite(scale)):
-            raise ValueError(f"pixel_scale_arcsec: expected a positive number, got {pixel_scale_arcsec!r}")
-        factor = scale * ARCSEC_RAD
-    else:
-        raise ValueError(f"unit: expected one of {SLOPE_UNITS}, got {unit!r}")
-    return arr * factor
+# --------------------------------------------------------------------------- tip/tilt
 
 
 def tip_tilt(pol_slopes: ArrayLike, subap_mask: ArrayLike) -> NDArray[np.float64]:

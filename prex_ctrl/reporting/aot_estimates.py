@@ -33,7 +33,7 @@ def write_estimate_aot(source, estimate: WindEstimate, out_dir: str | Path, sky_
     Path
         The file written.
     """
-    from drivers.files.aot import add_atmospheric_estimate, atmospheric_estimate, write_aosystem
+    from drivers.files.aot_write import add_atmospheric_estimate, atmospheric_estimate, write_aosystem
 
     layers = [layer for layer in estimate.layers if math.isfinite(layer.get("speed_m_s", math.nan))]
     if layers:

@@ -38,7 +38,6 @@ import numpy as np
 from prex_ctrl.hil.in_process import make_controller, pipeline_settings
 from prex_ctrl.cli.wind_command import json_safe
 from prex_ctrl.config import Config
-from prex_ctrl.estimation.pol import slopes_to_m_per_m
 from prex_ctrl.estimation.pipeline import PrexPipeline
 from prex_ctrl.estimation.subapertures import wind_fit_inputs
 from prex_ctrl.estimation.wind_fit_runner import warm_up_slopes
@@ -132,7 +131,7 @@ class ControllerNode:
             links.telemetry_endpoint, links.static_endpoint, self.names, security=self.security,
             context=self.context, stall_timeout_s=links.stall_timeout_s,
             request_timeout_s=links.request_timeout_s, request_retries=links.request_retries,
-            fringe_endpoint=links.fringe_endpoint)
+            fringe_endpoint=links.fringe_endpoint, pixel_scale_arcsec=links.rtc_pixel_scale_arcsec)
         try:
             static = [self.rtc.fetch_static(name) for name in self.names]
         except BaseException:  # no RTC (yet): release the sockets before the caller retries
@@ -284,9 +283,7 @@ class ControllerNode:
         elif frames.restarted:
             self._on_rtc_restart(frames)
         self.frozen = False
-        res = np.stack([frames.frames[name].residual_slopes for name in self.names])
-        if self.slope_units != "rad":
-            res = slopes_to_m_per_m(res, self.slope_units, self.config.wfs.pixel_scale_arcsec)
+        res = np.stack([frames.frames[name].residual_slopes for name in self.names])  # m/m: the RTC client converts
         cmd = np.stack([frames.frames[name].commands for name in self.names])
         index = frames.frame_counter + self._index_offset
         t = index / self.frame_rate_hz

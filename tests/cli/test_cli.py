@@ -78,7 +78,7 @@ def test_hil_bad_config_is_named(tmp_path):
 
 
 def test_wind_writes_its_estimate_back_as_aot(recording, tmp_path):
-    from drivers.files.aot import read_atmospheric_estimate
+    from drivers.files.aot_read import read_atmospheric_estimate
     from drivers.files.reader import read_telemetry
 
     source = recording / "vlti_gravity_U1.npz"

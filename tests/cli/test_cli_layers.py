@@ -157,7 +157,7 @@ def test_site_comparison_conventions():
 
 
 def test_layers_write_their_estimates_back_as_aot(tmp_path):
-    from drivers.files.aot import read_atmospheric_estimate
+    from drivers.files.aot_read import read_atmospheric_estimate
     from hil_sim.plant import HILPlant
     from hil_sim.recording.recorder import record_run
     from prex_ctrl.config import load_config

@@ -20,7 +20,8 @@ import pytest
 
 pytest.importorskip("aotpy")
 
-from drivers.files.aot import read_atmospheric_estimate, write_aot  # noqa: E402
+from drivers.files.aot_read import read_atmospheric_estimate  # noqa: E402
+from drivers.files.aot_write import write_aot  # noqa: E402
 from drivers.files.npz import write_npz  # noqa: E402
 from hil_sim.recording.eso_writer import write_ciao_recording  # noqa: E402
 from hil_sim.plant import HILPlant  # noqa: E402

@@ -25,12 +25,8 @@ from drivers.files.eso import (
     read_eso_recording,
     site_wind_of,
 )
-from drivers.files.aot import (
-    add_atmospheric_estimate,
-    atmospheric_estimate,
-    read_atmospheric_estimate,
-    write_aosystem,
-)
+from drivers.files.aot_read import read_atmospheric_estimate
+from drivers.files.aot_write import add_atmospheric_estimate, atmospheric_estimate, write_aosystem
 from drivers.files.npz import write_npz
 from drivers.files.reader import (
     find_telemetry_sources,

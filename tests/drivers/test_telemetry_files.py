@@ -14,9 +14,9 @@ import pytest
 
 aotpy = pytest.importorskip("aotpy")
 
-from drivers.files.aot import (ESTIMATE_UID, read_aot, read_atmospheric_estimate,  # noqa: E402
-                                   slope_unit_factor, verify_aot, write_aot,
-                                   write_atmospheric_estimate)
+from drivers.files.aot_mapping import ESTIMATE_UID  # noqa: E402
+from drivers.files.aot_read import read_aot, read_atmospheric_estimate  # noqa: E402
+from drivers.files.aot_write import verify_aot, write_aot, write_atmospheric_estimate  # noqa: E402
 from drivers.files.npz import read_npz, write_npz  # noqa: E402
 from drivers.files.record import TelemetryRecord, grid_from_vector, valid_vector  # noqa: E402
 
@@ -338,14 +338,6 @@ def test_aot_pixels_like_aotpy_ciao(rng, tmp_path):
     np.testing.assert_allclose(back.interaction_matrix, rec.interaction_matrix, rtol=1e-14)
 
 
-def test_slope_unit_factor():
-    assert slope_unit_factor("rad") == 1.0
-    assert slope_unit_factor("arcsec") == pytest.approx(4.84813681109536e-06)
-    assert slope_unit_factor("pix", 0.5) == pytest.approx(0.5 * 4.84813681109536e-06)
-    with pytest.raises(ValueError, match="unknown slope unit 'furlong'"):
-        slope_unit_factor("furlong")
-
-
 def test_aot_metadata_and_sky_rotation(rng, tmp_path):
     rec = make_record(rng, layer_wind_directions_deg=np.array([350.0, 45.0, 180.0]),
                       L0_m=np.inf)
@@ -452,7 +444,8 @@ def test_aot_minimal_record(rng, tmp_path):
 def test_aot_from_an_eso_recording_keeps_the_site_wind_out_of_the_layers(rng, tmp_path):
     """The site monitor's wind (from, North through East) is never the record's layer wind."""
     from drivers.files.eso import SITE_MONITOR_UID
-    from drivers.files.aot import _SITE_MONITOR_UID, write_aosystem
+    from drivers.files.aot_mapping import SITE_MONITOR_UID as _SITE_MONITOR_UID
+    from drivers.files.aot_write import write_aosystem
     from drivers.files.reader import read_telemetry_source
     from hil_sim.recording.eso_writer import write_ciao_recording
 

@@ -28,7 +28,6 @@ from prex_ctrl.estimation.pol import (
     ARCSEC_RAD,
     PolSlopeReconstructor,
     pol_slopes_batch,
-    slopes_to_m_per_m,
     tip_tilt,
 )
 from prex_ctrl.estimation.wind_fit import (
@@ -520,19 +519,6 @@ def test_pol_errors_name_the_array():
         PolSlopeReconstructor(im, MASK, -1)
     with pytest.raises(ValueError, match="initial: expected one of"):
         PolSlopeReconstructor(im, MASK, 1, initial="last")
-
-
-def test_unit_conversion_at_the_edge():
-    x = np.array([1.0, -2.0, np.nan])
-    np.testing.assert_array_equal(slopes_to_m_per_m(x, "m/m"), x)
-    np.testing.assert_array_equal(slopes_to_m_per_m(x, "rad"), x)
-    np.testing.assert_allclose(slopes_to_m_per_m(x, "arcsec"), x * math.pi / 648000)
-    np.testing.assert_allclose(slopes_to_m_per_m(x, "pixel", pixel_scale_arcsec=0.5), x * 0.5 * ARCSEC_RAD)
-    assert slopes_to_m_per_m(np.array([2]), "pixel", 0.5)[0] == pytest.approx(4.8481368e-6, rel=1e-7)
-    with pytest.raises(ValueError, match="pixel_scale_arcsec"):
-        slopes_to_m_per_m(x, "pixel")
-    with pytest.raises(ValueError, match="unit: expected one of"):
-        slopes_to_m_per_m(x, "mas")
 
 
 def test_tip_tilt_is_the_nan_aware_pupil_mean():

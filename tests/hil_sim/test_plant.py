@@ -5,7 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.files.aot import read_aot, verify_aot
+from drivers.files.aot_read import read_aot
+from drivers.files.aot_write import verify_aot
 from drivers.files.npz import read_npz
 from hil_sim.plant import HILPlant
 from hil_sim.recording.recorder import record_run
