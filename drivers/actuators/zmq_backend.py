@@ -7,7 +7,6 @@ node binds its command SUB and its status PUB ("Who binds"); this backend connec
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Sequence
 from typing import Any
 

@@ -19,7 +19,7 @@ CIAO: what the recording lacks, from the instrument (`CIAO`)
   ``ESO VLT AT<n>``; the record is named ``U<n>`` after the header's ``TELESCOP``);
 - the subaperture map: 68 valid on 9 x 9, the annulus of centres 0.5 to 4.5 pitches
   from the middle, gradients taken in row-major order over it;
-- the gradient unit: pixels of 0.5 arcsec (DESIGN.md), also that of ``HO_IM``;
+- the gradient unit: pixels of 0.5 arcsec (docs/conventions.md), also that of ``HO_IM``;
 - the loop delay: 2 frames;
 - the tip-tilt mirror's interaction matrix, which the loop data do not hold: it is
   ``HO_IM @ TT2HO`` when the folder has CIAO's ``RecnOptimiser.TT2HO.fits`` (kept with
@@ -140,7 +140,7 @@ class EsoInstrument:
         return mask
 
 
-#: GRAVITY's CIAO on the UTs (Perera et al. 2021, table 1; DESIGN.md).
+#: GRAVITY's CIAO on the UTs (Perera et al. 2021, table 1; docs/conventions.md).
 CIAO = EsoInstrument("CIAO", "CIAO_LOOP_0001.fits", 9, 68, 8.2, 1.116, 0.5, 2, 1.95e-6)
 
 #: NAOMI on the ATs (Woillez et al. 2019, A&A 629, A41): 4 x 4 SH, 12 valid; the 1.82 m

@@ -1,4 +1,4 @@
-"""Telemetry file, version 1, as ``.npz`` (DESIGN.md, "Telemetry file, version 1").
+"""Telemetry file, version 1, as ``.npz`` (docs/conventions.md, "Telemetry file, version 1").
 
 One telescope per file. Keys (SI units; every array is a plain, pickle-free numpy array):
 

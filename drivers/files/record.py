@@ -2,7 +2,7 @@
 
 A `TelemetryRecord` is what `drivers.files.npz`, `drivers.files.aot_read` and
 `drivers.files.aot_write` read and write. It holds arrays only and checks them once, on construction, against the conventions
-of DESIGN.md:
+of docs/conventions.md:
 
 - slopes are OPD gradients in m/m (= radians of wavefront tilt), shaped ``(T, 2, N, N)``,
   ``[:, 0]`` the x-slope (along columns j), ``[:, 1]`` the y-slope (along rows i), NaN
