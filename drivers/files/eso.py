@@ -3,7 +3,7 @@
 ESO's AO systems record a folder of FITS files per data set; ``aotpy.translators``
 turn each into an AOT `aotpy.AOSystem`. This module recognises such a folder, runs the
 translator, completes the system with what the recording does not carry (below), and
-builds the `drivers.files.record.TelemetryRecord` with `drivers.files.aot`'s
+builds the `drivers.files.record.TelemetryRecord` with `drivers.files.aot_read`'s
 mapping. The site monitor's wind, which the translator keeps as the AtmosphericParameters
 ``ESO ASM (Astronomical Site Monitor)`` (header ``ESO TEL AMBI WINDSP`` in m/s and
 ``ESO TEL AMBI WINDDIR`` in degrees, the direction the wind blows *from*, North through
@@ -19,7 +19,7 @@ CIAO: what the recording lacks, from the instrument (`CIAO`)
   ``ESO VLT AT<n>``; the record is named ``U<n>`` after the header's ``TELESCOP``);
 - the subaperture map: 68 valid on 9 x 9, the annulus of centres 0.5 to 4.5 pitches
   from the middle, gradients taken in row-major order over it;
-- the gradient unit: pixels of 0.5 arcsec (DESIGN.md), also that of ``HO_IM``;
+- the gradient unit: pixels of 0.5 arcsec (docs/conventions.md), also that of ``HO_IM``;
 - the loop delay: 2 frames;
 - the tip-tilt mirror's interaction matrix, which the loop data do not hold: it is
   ``HO_IM @ TT2HO`` when the folder has CIAO's ``RecnOptimiser.TT2HO.fits`` (kept with
@@ -51,7 +51,7 @@ so that it is complete as AOT. The record is named ``AT<n>`` after ``TELESCOP``
 
 r0 comes from CIAO's own ``ESO AOS ATM SEEING``, and from the site monitor's seeing for
 GPAO and NAOMI. The completions are set on the translated system too, so that writing it
-as AOT (with P-REx's estimates, `drivers.files.aot.write_aosystem`) gives a file that
+as AOT (with P-REx's estimates, `drivers.files.aot_write.write_aosystem`) gives a file that
 reads back alone.
 """
 
@@ -68,7 +68,9 @@ from typing import Any
 
 import numpy as np
 
-from drivers.files.aot import SITE_MONITOR_UID, aot_subaperture_mask, record_from_aosystem
+from drivers.files.aot_mapping import SITE_MONITOR_UID, aot_subaperture_mask
+from drivers.files.aot_read import record_from_aosystem
+from drivers.slope_units import ARCSEC_RAD
 from drivers.files.record import TelemetryRecord
 
 __all__ = [
@@ -87,7 +89,6 @@ __all__ = [
 #: UID aotpy's ESO translators give the site monitor's AtmosphericParameters.
 
 
-_ARCSEC_RAD = math.pi / 648000.0
 _GPAO_FOLDER = re.compile(r".*\d{8}T\d{6}-(?P<pipeline>.*)LoopRecorder")
 
 
@@ -139,7 +140,7 @@ class EsoInstrument:
         return mask
 
 
-#: GRAVITY's CIAO on the UTs (Perera et al. 2021, table 1; DESIGN.md).
+#: GRAVITY's CIAO on the UTs (Perera et al. 2021, table 1; docs/conventions.md).
 CIAO = EsoInstrument("CIAO", "CIAO_LOOP_0001.fits", 9, 68, 8.2, 1.116, 0.5, 2, 1.95e-6)
 
 #: NAOMI on the ATs (Woillez et al. 2019, A&A 629, A41): 4 x 4 SH, 12 valid; the 1.82 m
@@ -317,7 +318,7 @@ def _complete_pupil(system, instrument: EsoInstrument, pixel_scale_arcsec: float
     wfs.wavelength = instrument.wavelength_m
     if wfs.detector is None:
         wfs.detector = aotpy.Detector("WFS detector")
-    wfs.detector.pixel_scale = pixel_scale_arcsec * _ARCSEC_RAD
+    wfs.detector.pixel_scale = pixel_scale_arcsec * ARCSEC_RAD
 
 
 def _complete_ciao(system, path: Path, instrument: EsoInstrument, pixel_scale_arcsec: float,

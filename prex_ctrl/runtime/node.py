@@ -40,7 +40,6 @@ import numpy as np
 
 from prex_ctrl.control.modes import MODE_PREX_WOOFER
 from prex_ctrl.config import Config
-from prex_ctrl.estimation.pol import slopes_to_m_per_m
 from prex_ctrl.estimation.pipeline import PrexPipeline
 from prex_ctrl.estimation.wind_fit_runner import warm_up_slopes
 from prex_ctrl.runtime.assembly import actuator_options, geometry_from_static, make_controller, make_pipeline
@@ -126,7 +125,7 @@ class ControllerNode:
             links.telemetry_endpoint, links.static_endpoint, self.names, security=self.security,
             context=self.context, stall_timeout_s=links.stall_timeout_s,
             request_timeout_s=links.request_timeout_s, request_retries=links.request_retries,
-            fringe_endpoint=links.fringe_endpoint)
+            fringe_endpoint=links.fringe_endpoint, pixel_scale_arcsec=links.rtc_pixel_scale_arcsec)
         self.pipeline = None
         self.actuator = None
         self.publisher = None
@@ -240,9 +239,7 @@ class ControllerNode:
         elif frames.restarted:
             self._on_rtc_restart(frames)
         self.frozen = False
-        res = np.stack([frames.frames[name].residual_slopes for name in self.names])
-        if self.slope_units != "rad":
-            res = slopes_to_m_per_m(res, self.slope_units, self.config.wfs.pixel_scale_arcsec)
+        res = np.stack([frames.frames[name].residual_slopes for name in self.names])  # m/m: the RTC client converts
         cmd = np.stack([frames.frames[name].commands for name in self.names])
         index = frames.frame_counter + self._index_offset
         t = index / self.frame_rate_hz
