@@ -15,12 +15,15 @@ the coefficients from here, so the tuned split is the one applied.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from prex_ctrl.validation import positive_finite
+
+if TYPE_CHECKING:
+    import control
 
 __all__ = ["crossover_pole", "highpass_coefficients", "crossover_highpass", "highpass_response"]
 
@@ -79,6 +82,8 @@ def crossover_highpass(crossover_hz: float, ao_rate_hz: float) -> control.Transf
     fc = positive_finite(crossover_hz, "crossover_hz", "Hz")
     rate = positive_finite(ao_rate_hz, "ao_rate_hz", "Hz")
     num, den = highpass_coefficients(fc, rate)
+    import control  # python-control loads matplotlib: only the loop design needs it, not the tweeter
+
     # Same length in z^-1 and z: (a - a z^-1)/(1 - a z^-1) = (a z - a)/(z - a).
     return control.tf(list(num), list(den), 1.0 / rate, inputs="prex_opd", outputs="tweeter_opd",
                       name="crossover_highpass")
