@@ -26,7 +26,7 @@ import numpy as np
 import scipy.fft as sfft
 from timing import timed
 
-from prex_ctrl.estimation.covariance.maps import StreamingCovariance, covariance_maps
+from prex_ctrl.estimation.covariance import covariance_maps
 from prex_ctrl.estimation.pol import PolSlopeReconstructor, pol_slopes_batch
 from prex_ctrl.estimation.subapertures import illuminated_centroids
 from prex_ctrl.estimation.wind_fit import default_binning, default_lags, estimate_wind, fit_wind
@@ -126,12 +126,6 @@ def main() -> None:
     frames = np.concatenate([pol, pol, pol])
     it = iter(range(10**9))
     row("9x9 PolSlopeReconstructor.update", per_frame(lambda f: rec.update(f, cmds[next(it) % 1000]), frames, 500), "us")
-    for window, length in (("sliding", 1000), ("exponential", 500.0)):
-        for lag_set in (lags1[-1:], lags1):
-            sc = StreamingCovariance(mask, lag_set, window, length)
-            row(f"9x9 StreamingCovariance.update, {window}, {lag_set.size} lag(s)",
-                per_frame(sc.update, frames, 1100), "us", per=lag_set.size)
-        row(f"9x9 StreamingCovariance.maps(), {window}, {lag_set.size} lags", timed(sc.maps, max(reps // 4, 5)))
 
     print("\nGRAVITY+ 40x40, 1 kHz")
     n40, pitch40, rate40 = 40, 8.2 / 40, 1000.0
@@ -139,12 +133,6 @@ def main() -> None:
     pol40 = frozen_flow(n40, pitch40, rate40, 3000, 10.0, 45.0, seed=2)
     lags40 = default_lags(rate40, pitch40, 2000)
     print(f"  {int(mask40.sum())} valid subapertures; lags {lags40.tolist()} frames")
-    for window, length in (("sliding", 2000), ("exponential", 1000.0)):
-        for lag_set in (lags40[-1:], lags40):
-            sc = StreamingCovariance(mask40, lag_set, window, length)
-            row(f"40x40 StreamingCovariance.update, {window}, {lag_set.size} lag(s)",
-                per_frame(sc.update, pol40, 2100), "us", per=lag_set.size)
-    row(f"40x40 StreamingCovariance.maps(), {window}, {lag_set.size} lags", timed(sc.maps, 10))
     row(f"40x40 estimate_wind, 2000 frames (fft, binning {default_binning(rate40, pitch40)})",
         timed(lambda: estimate_wind(pol40[:2000], mask40, rate40, pitch40), 5))
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from prex_ctrl.estimation.site_wind import site_comparison
 from prex_ctrl.cli.wind_command import json_safe, pol_slopes_of
-from prex_ctrl.estimation.covariance.maps import covariance_maps
+from prex_ctrl.estimation.covariance import covariance_maps
 from prex_ctrl.estimation.layers.detection import (
     LayerReport,
     classify_wind,

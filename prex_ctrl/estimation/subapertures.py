@@ -12,7 +12,7 @@ The bias has a simple first-order cause: a partly lit subaperture's slope is
 the mean gradient over its lit part, i.e. (for a smooth wavefront) the
 gradient at that part's centroid, which lies inside the pupil rather than at
 the square's centre. :func:`illuminated_centroids` gives those centroids, and
-:func:`prex_ctrl.estimation.covariance.maps.separation_offsets` turns them into the true
+:func:`prex_ctrl.estimation.covariance.separation_offsets` turns them into the true
 mean separation of each covariance-map pixel, so that the peak can be located
 in true separations and the partly lit subapertures (more pairs, less
 scatter) used without the bias.

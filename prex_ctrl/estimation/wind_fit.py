@@ -6,7 +6,7 @@ the centre (slowly developing dome seeing stays at the centre) and not at the
 edge (few subaperture pairs there, so a large statistical error); it is then
 located to sub-subaperture precision by a 2-D Gaussian fit.  Under frozen
 flow, W(x, t + dt) = W(x - v dt, t), the peak sits at separation
-delta = +v dt (:mod:`prex_ctrl.estimation.covariance.maps`), so
+delta = +v dt (:mod:`prex_ctrl.estimation.covariance.batch`), so
 
     v = delta * pitch / dt,      dt = lag_frames / frame_rate.
 
@@ -54,7 +54,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from prex_ctrl.estimation.covariance.maps import batch_maps, check_lags, separation_offsets
+from prex_ctrl.estimation.covariance import batch_maps, check_lags, separation_offsets
 from prex_ctrl.estimation.gaussian_fit import POSITIVE_WIDTH, fit_gaussian_2d, lm_fit_gaussians
 
 __all__ = [
@@ -289,7 +289,7 @@ def _fit_window(image, offsets, row, col, half, max_iter):
 
     Pixel (i, j) sits at (j - col + offsets[0, i, j], i - row + offsets[1, i, j]):
     ``offsets`` (2, size, size) are the true minus grid separations
-    (:func:`prex_ctrl.estimation.covariance.maps.separation_offsets`; zeros for the grid).
+    (:func:`prex_ctrl.estimation.covariance.separation_offsets`; zeros for the grid).
     Values are scaled to O(1) for the fit and back.  Returns (params, cov, ok).
     """
     size = image.shape[0]
@@ -434,7 +434,7 @@ def default_binning(frame_rate_hz: float, pitch_m: float, max_speed_m_s: float =
 
     Block-averaging smears the map over +-binning frames of offset, i.e.
     +-0.25 subaperture here, symmetrically (the peak does not move), and
-    keeps the averaging of white WFS noise (:mod:`prex_ctrl.estimation.covariance.maps`).
+    keeps the averaging of white WFS noise (:mod:`prex_ctrl.estimation.covariance.batch`).
     CIAO at 500 Hz: 4.
     """
     return max(1, math.floor(0.25 * pitch_m * frame_rate_hz / max_speed_m_s))
@@ -651,7 +651,7 @@ def fit_wind(
     Parameters
     ----------
     maps : array_like, shape (n_lags, 2N - 1, 2N - 1)
-        Covariance maps, centre = zero separation (:mod:`prex_ctrl.estimation.covariance.maps`).
+        Covariance maps, centre = zero separation (:mod:`prex_ctrl.estimation.covariance.batch`).
     lags_frames : sequence of int
         Temporal offset of each map, frames.
     frame_rate_hz : float
@@ -684,7 +684,7 @@ def fit_wind(
         another offset, flags "multiple strong layers".
     separation_offsets : array_like, shape (2, 2N - 1, 2N - 1), optional
         True minus grid separation (dx, dy) of each map pixel, subapertures
-        (:func:`prex_ctrl.estimation.covariance.maps.separation_offsets`): the peak is then
+        (:func:`prex_ctrl.estimation.covariance.separation_offsets`): the peak is then
         located in true separations, which removes the bias of partly lit
         subapertures.  Default: the grid.
 
@@ -797,7 +797,7 @@ def estimate_wind(
 ) -> WindEstimate:
     """Wind of the dominant layer from a block of POL slopes (Perera et al. 2021, sec. 4).
 
-    Covariance maps (:func:`prex_ctrl.estimation.covariance.maps.covariance_maps`) at
+    Covariance maps (:func:`prex_ctrl.estimation.covariance.covariance_maps`) at
     several offsets, then :func:`fit_wind`.
 
     Parameters
@@ -817,7 +817,7 @@ def estimate_wind(
         :data:`SLOW_LAYER_MAX_LAG_S`) are tried before that verdict.
     binning : int, optional
         Frames averaged per block before the maps (cost / binning, same
-        precision: :mod:`prex_ctrl.estimation.covariance.maps`); default
+        precision: :mod:`prex_ctrl.estimation.covariance.batch`); default
         :func:`default_binning` (4 for CIAO at 500 Hz), or with explicit
         offsets the largest block up to that which divides them all; 1 = the
         exact frame-by-frame estimator.
@@ -838,7 +838,7 @@ def estimate_wind(
         (dx, dy) in subapertures: the lit-part centroids of
         :func:`prex_ctrl.estimation.subapertures.illuminated_centroids`.  The
         peak is then located in true separations
-        (:func:`prex_ctrl.estimation.covariance.maps.separation_offsets`), which removes
+        (:func:`prex_ctrl.estimation.covariance.separation_offsets`), which removes
         the partial-illumination bias, so all valid subapertures can be used.
 
     Returns

@@ -59,7 +59,7 @@ def plot_layer_montage(
     Parameters
     ----------
     maps : array_like, shape (n_lags, 2N - 1, 2N - 1)
-        Covariance maps, (m/m)^2 (:func:`prex_ctrl.estimation.covariance.maps.covariance_maps`), one per
+        Covariance maps, (m/m)^2 (:func:`prex_ctrl.estimation.covariance.covariance_maps`), one per
         offset of ``lags_frames``; centre = zero separation.
     lags_frames : sequence of int
         Offsets, frames, as given to :func:`prex_ctrl.estimation.layers.detection.detect_layers`

@@ -16,8 +16,7 @@ import pytest
 import scipy.fft as sfft
 from scipy.optimize import curve_fit
 
-from prex_ctrl.estimation.covariance.maps import (
-    StreamingCovariance,
+from prex_ctrl.estimation.covariance import (
     covariance_maps,
     map_separations,
     separation_offsets,
@@ -164,79 +163,6 @@ def test_pair_counts_of_a_full_square():
     np.testing.assert_array_equal(counts[1], 2 * 15 * per_frame)
 
 
-@pytest.mark.parametrize("window", [8, 25, 60, 400])
-def test_sliding_window_equals_batch_over_the_window(window):
-    """Streaming maps == batch maps of the last W frames, at any time, dropouts included."""
-    pol, mask = random_slopes(2, t_count=150)
-    lags = [0, 2, 7]
-    stream = StreamingCovariance(mask, lags, "sliding", window)
-    for n in range(pol.shape[0]):
-        stream.update(pol[n])
-        if n % 13 == 0 or n == pol.shape[0] - 1:
-            first = max(0, n + 1 - window)
-            if n + 1 - first <= max(lags):
-                continue  # the batch form needs a pair at every lag
-            maps, counts = stream.maps(return_counts=True)
-            batch, batch_counts = covariance_maps(pol[first : n + 1], mask, lags, return_counts=True)
-            np.testing.assert_array_equal(counts, batch_counts)
-            np.testing.assert_array_equal(np.isnan(maps), np.isnan(batch))
-            np.testing.assert_allclose(maps, batch, rtol=0, atol=1e-12 * np.nanmax(np.abs(batch)) * 100)
-            assert stream.variance() == pytest.approx(zero_lag_variance(pol[first : n + 1], mask), rel=1e-12)
-    assert stream.n_frames == pol.shape[0]
-
-
-def test_sliding_window_on_frozen_flow_agrees_to_round_off(flow_10ms_45):
-    pol = flow_10ms_45
-    lags = [0, 45, 126]
-    stream = StreamingCovariance(MASK, lags, "sliding", 600)
-    for frame in pol:
-        stream.update(frame)
-    batch = covariance_maps(pol[-600:], MASK, lags)
-    np.testing.assert_allclose(stream.maps(), batch, rtol=0, atol=1e-10 * np.nanmax(batch))
-
-
-def test_exponential_window_equals_weighted_estimator_without_dropouts():
-    rng = np.random.default_rng(3)
-    mask = pupil_mask(7, 0.25)
-    pol = rng.standard_normal((200, 2, 7, 7)) + 2.0 * rng.standard_normal((1, 2, 7, 7))
-    pol[:, :, ~mask] = np.nan
-    tau, lags = 40.0, [0, 3]
-    stream = StreamingCovariance(mask, lags, "exponential", tau)
-    for frame in pol:
-        stream.update(frame)
-    # weighted reference: frame t has weight lam^(T-1-t), a pair the weight of its later frame
-    lam = math.exp(-1 / tau)
-    w = lam ** (pol.shape[0] - 1 - np.arange(pol.shape[0]))
-    valid = np.isfinite(pol) & mask
-    weight = np.maximum((w[:, None, None, None] * valid).sum(0), 1e-300)  # 0 outside the mask
-    mu = (w[:, None, None, None] * np.where(valid, pol, 0)).sum(0) / weight
-    g = np.where(valid, pol - mu, 0.0)
-    maps = stream.maps()
-    for li, lag in enumerate(lags):
-        a, b, wp = g[: pol.shape[0] - lag], g[lag:], w[lag:, None, None, None]
-        for dy, dx in [(0, 0), (1, 0), (-2, 3), (0, -1)]:
-            sa = np.s_[:, :, max(0, -dy) : 7 - max(0, dy), max(0, -dx) : 7 - max(0, dx)]
-            sb = np.s_[:, :, max(0, dy) : 7 - max(0, -dy), max(0, dx) : 7 - max(0, -dx)]
-            va, vb = valid[: pol.shape[0] - lag][sa], valid[lag:][sb]
-            expected = (wp * a[sa] * b[sb]).sum() / (wp * va * vb).sum()
-            assert maps[li, 6 + dy, 6 + dx] == pytest.approx(expected, rel=1e-10, abs=1e-12)
-    assert stream.frames_in_window == pytest.approx((1 - lam**200) / (1 - lam))
-
-
-def test_exponential_window_tracks_the_sliding_one_on_frozen_flow(flow_10ms_45):
-    """Same peak, dropouts or not (exponential corrections use the mean of their time)."""
-    pol = flow_10ms_45.copy()
-    lost = np.random.default_rng(4).random((pol.shape[0], N, N)) < 0.05
-    pol[:, 0][lost] = np.nan
-    pol[:, 1][lost] = np.nan
-    stream = StreamingCovariance(MASK, [75], "exponential", 400.0)
-    for frame in pol:
-        stream.update(frame)
-    result = fit_wind(stream.maps(), [75], RATE, PITCH, zero_lag_variance=stream.variance())
-    assert result.quality == QUALITY_OK
-    assert result.speed_m_s == pytest.approx(10.0, abs=0.8)
-
-
 def test_peak_sign_is_plus_v_dt():
     """frame[t+1] = frame[t] moved one column to +x (v along +x): peak at dx = +1, dy = 0."""
     rng = np.random.default_rng(5)
@@ -323,17 +249,10 @@ def test_wind_recovered_from_two_seconds(speed, direction, seed):
         assert math.hypot(*lag.velocity_m_s) == pytest.approx(speed, rel=0.1)
 
 
-def test_streaming_maps_give_the_batch_wind(flow_10ms_45):
+def test_float32_products_give_the_float64_wind(flow_10ms_45):
     lags = default_lags(RATE, PITCH, 1000)
-    stream = StreamingCovariance(MASK, lags, "sliding", 1000)
-    for frame in flow_10ms_45:
-        stream.update(frame)
-    maps, counts = stream.maps(return_counts=True)
-    live = fit_wind(maps, lags, RATE, PITCH, zero_lag_variance=stream.variance(), counts=counts)
     batch = estimate_wind(flow_10ms_45, MASK, RATE, PITCH, lags, binning=1, dtype=np.float64)
-    assert live.quality == batch.quality == QUALITY_OK
-    assert live.speed_m_s == pytest.approx(batch.speed_m_s, rel=1e-8)
-    assert live.direction_deg == pytest.approx(batch.direction_deg, rel=1e-8)
+    assert batch.quality == QUALITY_OK
     single = estimate_wind(flow_10ms_45, MASK, RATE, PITCH, lags, binning=1)  # float32 products
     assert single.speed_m_s == pytest.approx(batch.speed_m_s, rel=1e-5)
     assert single.direction_deg == pytest.approx(batch.direction_deg, rel=1e-5)
@@ -365,12 +284,6 @@ def test_constant_slopes_give_no_peak_and_no_velocity(value):
     for v in (result.speed_m_s, result.direction_deg, result.vx_m_s, result.vy_m_s):
         assert math.isnan(v)
     assert result.layers == []
-    stream = StreamingCovariance(MASK, [20, 60], "sliding", 300)
-    for frame in pol:
-        stream.update(frame)
-    assert stream.variance() == 0.0
-    live = fit_wind(stream.maps(), [20, 60], RATE, PITCH, zero_lag_variance=stream.variance())
-    assert live.quality == QUALITY_NO_PEAK and math.isnan(live.speed_m_s)
 
 
 def test_slow_layer_is_too_central():
@@ -431,15 +344,6 @@ def test_shape_and_dtype_errors_name_the_array():
         covariance_maps(pol, MASK, [10])
     with pytest.raises(TypeError, match="lags_frames: expected integer"):
         covariance_maps(pol, MASK, [1.5])
-    stream = StreamingCovariance(MASK, [1, 3], "sliding", 10)
-    with pytest.raises(ValueError, match=r"pol_frame: expected shape \(2, 9, 9\)"):
-        stream.update(pol[0, 0])
-    with pytest.raises(TypeError, match="pol_frame: expected real"):
-        stream.update(pol[0].astype(complex))
-    with pytest.raises(ValueError, match="window: expected one of"):
-        StreamingCovariance(MASK, [1], "boxcar", 10)
-    with pytest.raises(ValueError, match="length_frames"):
-        StreamingCovariance(MASK, [10], "sliding", 10)
     with pytest.raises(ValueError, match=r"maps: expected shape"):
         fit_wind(np.zeros((2, 16, 16)), [1, 2], RATE, PITCH)
     with pytest.raises(ValueError, match="lags_frames: expected 2 offsets"):
@@ -554,23 +458,7 @@ def test_tip_tilt_is_the_nan_aware_pupil_mean():
         tip_tilt(pol[:, :, :8], MASK)
 
 
-# --------------------------------------------------------------------------- streaming DFT, lit centroids
-
-
-@pytest.mark.parametrize("n", [2, 5, 9, 16])
-def test_direct_dft_of_the_streaming_update_equals_scipy_rfftn(n):
-    from prex_ctrl.estimation.covariance.maps import _geometry, _grid_dft
-
-    rng = np.random.default_rng(n)
-    mask = pupil_mask(n, 0.0) if n > 2 else np.ones((2, 2), bool)
-    geom = _geometry(mask)
-    assert geom.dft
-    values = rng.standard_normal((2, geom.v))
-    out = np.zeros((2, geom.p, geom.pr), complex)
-    _grid_dft(values, geom.iy, geom.ix, geom.col_tab, geom.row_tab, np.zeros((n, 4 * geom.pr)),
-              np.zeros((2, 4 * geom.pr)), out)
-    expected = sfft.rfftn(geom.grid(values), axes=(-2, -1))
-    assert np.max(np.abs(out - expected)) <= 1e-13 * np.max(np.abs(expected))
+# --------------------------------------------------------------------------- lit centroids
 
 
 def test_lit_centroids_of_an_annulus():

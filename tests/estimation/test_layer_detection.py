@@ -25,7 +25,7 @@ import pytest
 
 from hil_sim.plant import HILPlant
 from prex_ctrl.config import load_config
-from prex_ctrl.estimation.covariance.maps import covariance_maps
+from prex_ctrl.estimation.covariance import covariance_maps
 from prex_ctrl.estimation.layers.detection import (
     CLASS_MULTIPLE,
     CLASS_NONE,

@@ -4,7 +4,7 @@ Perera et al. (2021), sec. 4: under frozen flow, W(x, t + dt) = W(x - v dt, t),
 every layer k of velocity v_k puts a peak of the POL-slope covariance map at
 separation
 
-    r_k(dt) = v_k dt / pitch        (subapertures; :mod:`prex_ctrl.estimation.covariance.maps`),
+    r_k(dt) = v_k dt / pitch        (subapertures; :mod:`prex_ctrl.estimation.covariance.batch`),
 
 and, the slopes of an on-axis source being the same whatever the altitude,
 every peak has the shape of the zero-offset map T_0 scaled by the layer's
@@ -124,7 +124,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 from scipy.ndimage import map_coordinates, spline_filter
 
-from prex_ctrl.estimation.covariance.maps import batch_maps, check_lags
+from prex_ctrl.estimation.covariance import batch_maps, check_lags
 from prex_ctrl.estimation.gaussian_fit import (
     DEFAULT_WIDTH_BOUNDS,
     fit_gaussian_2d,
@@ -694,7 +694,7 @@ def detect_layers_from_maps(
     ----------
     maps : array_like, shape (n_lags, 2N - 1, 2N - 1)
         Covariance maps, (m/m)^2, centre = zero separation
-        (:func:`prex_ctrl.estimation.covariance.maps.covariance_maps`).
+        (:func:`prex_ctrl.estimation.covariance.covariance_maps`).
     counts : array_like, shape like ``maps``
         Contributing pairs per pixel (``return_counts``); pooled maps of
         several telescopes: the summed counts.
