@@ -30,7 +30,7 @@ from timing import timed
 from hil_sim.plant import HILPlant
 from prex_ctrl.config import load_config
 from prex_ctrl.estimation.covariance import covariance_maps
-from prex_ctrl.estimation.layers.detection import (
+from prex_ctrl.estimation.layers import (
     default_layer_lags,
     detect_layers,
     detect_layers_from_maps,

@@ -1,10 +1,10 @@
 """``prex layers FILE``: the turbulent layers of one telescope's telemetry and the P-REx verdict.
 
 The covariance maps of the POL slopes at offsets up to 0.48 s, the layers tracked through
-them (:func:`prex_ctrl.estimation.layers.detection.detect_layers`: speed, direction and strength per
+them (:func:`prex_ctrl.estimation.layers.detect_layers`: speed, direction and strength per
 layer) and the verdict of Perera et al. (2021) sec. 4.2: a single dominant layer (P-REx
 usable), multiple strong layers, or the single-layer wind fit's reason why not (e.g. a peak
-too central: a too slow layer or dome seeing; :func:`prex_ctrl.estimation.layers.detection.classify_wind`).
+too central: a too slow layer or dome seeing; :func:`prex_ctrl.estimation.layers.classify_wind`).
 Where the recording carries the site monitor's wind (an ESO loop-data folder, or an AOT file
 written from one: ``ESO TEL AMBI WINDSP/WINDDIR``), the P-REx wind is compared with it as in
 the paper's figure 10 and as ``prex survey`` does (:func:`site_comparison`).
@@ -22,7 +22,7 @@ import numpy as np
 from prex_ctrl.estimation.site_wind import site_comparison
 from prex_ctrl.cli.wind_command import json_safe, pol_slopes_of
 from prex_ctrl.estimation.covariance import covariance_maps
-from prex_ctrl.estimation.layers.detection import (
+from prex_ctrl.estimation.layers import (
     LayerReport,
     classify_wind,
     default_layer_lags,

@@ -132,7 +132,7 @@ def register(commands: argparse._SubParsersAction) -> None:
 
 def _reason(quality: str, classification: str) -> tuple[bool, str]:
     """Usable?, and why (module docstring)."""
-    from prex_ctrl.estimation.layers.detection import CLASS_MULTIPLE
+    from prex_ctrl.estimation.layers import CLASS_MULTIPLE
     from prex_ctrl.estimation.wind_fit import QUALITY_MULTIPLE_LAYERS, QUALITY_OK, QUALITY_TOO_CENTRAL
 
     if quality == QUALITY_TOO_CENTRAL:
@@ -162,7 +162,7 @@ def survey_source(path: str, options: SurveyOptions = SurveyOptions()) -> dict[s
     import warnings
 
     from drivers.files.reader import read_telemetry_source
-    from prex_ctrl.estimation.layers.detection import classify_wind, detect_layers
+    from prex_ctrl.estimation.layers import classify_wind, detect_layers
     from prex_ctrl.estimation.subapertures import wind_fit_inputs
     from prex_ctrl.estimation.wind_fit import estimate_wind
 

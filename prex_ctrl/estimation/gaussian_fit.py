@@ -14,7 +14,7 @@ inside them.
   sub-subaperture peak position of :mod:`prex_ctrl.estimation.wind_fit`); the same
   answer as ``scipy.optimize.curve_fit`` at ~1 % of its cost.
 - :func:`fit_gaussians_2d`: K Gaussians, optionally on a plane, widths
-  bounded (blended peaks, :mod:`prex_ctrl.estimation.layers.detection`).
+  bounded (blended peaks, :mod:`prex_ctrl.estimation.layers.deblend`).
 - :func:`lm_fit_gaussians`: the numba kernel itself, for other numba
   kernels (no scaling of the values).
 - :func:`solve_small`: the dense linear solver the kernel uses.
@@ -53,7 +53,7 @@ STATUS_SINGULAR = 2
 STATUS_TOO_FEW_POINTS = 3
 
 #: Default width bounds of :func:`fit_gaussians_2d`, subapertures: a turbulent layer's
-#: covariance peak is ~0.9-1.0 wide on CIAO-like 9x9 maps (:mod:`prex_ctrl.estimation.layers.detection`).
+#: covariance peak is ~0.9-1.0 wide on CIAO-like 9x9 maps (:mod:`prex_ctrl.estimation.layers.deblend`).
 DEFAULT_WIDTH_BOUNDS = (0.3, 3.0)
 
 #: Smallest positive float: as a lower width bound, "width > 0".
@@ -306,7 +306,7 @@ def fit_gaussians_2d(
     width_bounds : (float, float)
         Allowed sx, sy, subapertures (steps leaving them are refused); the
         default is the range of a layer's peak on CIAO-like maps
-        (:mod:`prex_ctrl.estimation.layers.detection`).
+        (:mod:`prex_ctrl.estimation.layers.deblend`).
 
     Returns
     -------

@@ -55,7 +55,8 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from prex_ctrl.estimation.covariance import batch_maps, check_lags, separation_offsets
-from prex_ctrl.estimation.gaussian_fit import POSITIVE_WIDTH, fit_gaussian_2d, lm_fit_gaussians
+from prex_ctrl.estimation.gaussian_fit import fit_gaussian_2d
+from prex_ctrl.estimation.peaks import fit_peak, interior_mask, local_maxima
 
 __all__ = [
     "QUALITIES",
@@ -74,8 +75,6 @@ __all__ = [
     "estimate_wind",
     "fit_gaussian_2d",
     "fit_wind",
-    "interior_mask",
-    "local_maxima",
 ]
 
 QUALITY_OK = "ok"
@@ -218,147 +217,7 @@ def _no_wind(quality: str, lags=(), variance=math.nan, frame_rate=math.nan, pitc
     return WindEstimate(nan, nan, nan, nan, nan, nan, quality, [], tuple(lags), variance, frame_rate, pitch)
 
 
-# --------------------------------------------------------------------------- numba kernels
-
-
-@njit(cache=True)
-def local_maxima(image):
-    """Pixels >= all finite 8-neighbours and > at least one; sorted by value, descending.
-
-    ``image`` is a float64 map (NaN pixels are skipped and ignored as
-    neighbours).  Returns (rows, cols, values): int64, int64, float64 arrays.
-    """
-    rows, cols = image.shape
-    ri = np.empty(rows * cols, dtype=np.int64)
-    ci = np.empty(rows * cols, dtype=np.int64)
-    vals = np.empty(rows * cols)
-    m = 0
-    for i in range(rows):
-        for j in range(cols):
-            v = image[i, j]
-            if not np.isfinite(v):
-                continue
-            is_max = True
-            above_one = False
-            for di in range(-1, 2):
-                for dj in range(-1, 2):
-                    if di == 0 and dj == 0:
-                        continue
-                    a = i + di
-                    b = j + dj
-                    if a < 0 or a >= rows or b < 0 or b >= cols:
-                        continue
-                    w = image[a, b]
-                    if not np.isfinite(w):
-                        continue
-                    if w > v:
-                        is_max = False
-                    elif w < v:
-                        above_one = True
-            if is_max and above_one:
-                ri[m] = i
-                ci[m] = j
-                vals[m] = v
-                m += 1
-    order = np.argsort(-vals[:m])
-    return ri[:m][order], ci[:m][order], vals[:m][order]
-
-
-@njit(cache=True)
-def interior_mask(image, margin):
-    """Pixels whose (2 margin + 1)^2 neighbourhood is finite and inside the map.
-
-    ``image`` is a float64 map, ``margin`` an int; returns a bool array of its shape.
-    """
-    rows, cols = image.shape
-    out = np.zeros((rows, cols), dtype=np.bool_)
-    for i in range(margin, rows - margin):
-        for j in range(margin, cols - margin):
-            ok = True
-            for a in range(i - margin, i + margin + 1):
-                for b in range(j - margin, j + margin + 1):
-                    if not np.isfinite(image[a, b]):
-                        ok = False
-            out[i, j] = ok
-    return out
-
-
-@njit(cache=True)
-def _fit_window(image, offsets, row, col, half, max_iter):
-    """Gaussian fit on the finite pixels of the window around (row, col), in window coordinates.
-
-    Pixel (i, j) sits at (j - col + offsets[0, i, j], i - row + offsets[1, i, j]):
-    ``offsets`` (2, size, size) are the true minus grid separations
-    (:func:`prex_ctrl.estimation.covariance.separation_offsets`; zeros for the grid).
-    Values are scaled to O(1) for the fit and back.  Returns (params, cov, ok).
-    """
-    size = image.shape[0]
-    r0, r1 = max(0, row - half), min(size, row + half + 1)
-    c0, c1 = max(0, col - half), min(size, col + half + 1)
-    m = (r1 - r0) * (c1 - c0)
-    x = np.empty(m)
-    y = np.empty(m)
-    z = np.empty(m)
-    n = 0
-    for i in range(r0, r1):
-        for j in range(c0, c1):
-            v = image[i, j]
-            if np.isfinite(v):
-                x[n] = j - col + offsets[0, i, j]
-                y[n] = i - row + offsets[1, i, j]
-                z[n] = v
-                n += 1
-    params = np.full(6, np.nan)
-    cov = np.full((6, 6), np.nan)
-    if n <= 6 or not np.isfinite(image[row, col]):
-        return params, cov, False
-    scale = 0.0
-    low = np.inf
-    for k in range(n):
-        scale = max(scale, abs(z[k]))
-        low = min(low, z[k])
-    if not scale > 0:
-        return params, cov, False
-    p0 = np.array([(image[row, col] - low) / scale, 0.0, 0.0, 1.0, 1.0, low / scale])
-    # one Gaussian on a constant, widths > 0
-    params, cov, status = lm_fit_gaussians(
-        x[:n], y[:n], z[:n] / scale, p0, 1, False, max_iter, POSITIVE_WIDTH, np.inf
-    )
-    ok = status == 0 and params[0] > 0 and abs(params[1]) <= half + 0.5 and abs(params[2]) <= half + 0.5
-    for k in range(6):
-        ok = ok and np.isfinite(params[k])
-    params[0] *= scale
-    params[5] *= scale
-    for k in range(6):
-        cov[0, k] *= scale
-        cov[k, 0] *= scale
-        cov[5, k] *= scale
-        cov[k, 5] *= scale
-    return params, cov, ok
-
-
-@njit(cache=True)
-def _fit_peak(image, offsets, row, col, half, max_iter):
-    """Fit around (row, col); re-centre the window (twice at most) when the fit lands off the pixel.
-
-    Returns (ok, fitted row, fitted column, params, cov).
-    """
-    size = image.shape[0]
-    params, cov, ok = _fit_window(image, offsets, row, col, half, max_iter)
-    for _ in range(2):
-        if not ok:
-            break
-        new_row = row + int(np.round(params[2]))
-        new_col = col + int(np.round(params[1]))
-        if (new_row == row and new_col == col) or not (0 <= new_row < size and 0 <= new_col < size):
-            break
-        if not np.isfinite(image[new_row, new_col]):
-            break
-        p2, c2, ok2 = _fit_window(image, offsets, new_row, new_col, half, max_iter)
-        if not ok2:
-            break
-        row, col, params, cov = new_row, new_col, p2, c2
-    return ok, row + params[2], col + params[1], params, cov
+# --------------------------------------------------------------------------- per-map peak choice
 
 
 # Verdict codes of _lag_analysis, in the order of QUALITIES' reasons.
@@ -409,7 +268,7 @@ def _lag_analysis(image, offsets, margin, min_distance, half, min_value, multi_r
             and math.hypot(rows[m] - centre, cols[m] - centre) >= min_distance
         )
     rivals = np.flatnonzero(chosen)
-    ok, fy, fx, params, cov = _fit_peak(image, offsets, r0, c0, half, 100)
+    ok, fy, fx, params, cov = fit_peak(image, offsets, r0, c0, half, 100)
     if not ok:
         return _CODE_FIT, False, rows, cols, vals, rivals, np.nan, np.nan, params, err
     err[0] = math.sqrt(max(cov[1, 1], 0.0))
@@ -758,7 +617,7 @@ def fit_wind(
     layers = [{"speed_m_s": speed, "direction_deg": direction, "strength": best.strength}]
     image = images[[f.lag_frames for f in fits].index(best.lag_frames)]
     for dx, dy, strength in best.secondary:
-        ok, fy, fx, _, _ = _fit_peak(image, offsets, int(dy) + centre, int(dx) + centre, fit_half_width, 100)
+        ok, fy, fx, _, _ = fit_peak(image, offsets, int(dy) + centre, int(dx) + centre, fit_half_width, 100)
         if ok:  # sub-subaperture position of the other layer too
             dy, dx = fy - centre, fx - centre
         ux, uy = dx * pitch_m / best.dt_s, dy * pitch_m / best.dt_s

@@ -1,7 +1,7 @@
 """Covariance-map montage of the layer detection (Perera et al. 2021, figures 2-3), as PNG.
 
 One panel per temporal offset dt: the POL-slope covariance map over the reference variance
-(:attr:`prex_ctrl.estimation.layers.detection.LayerReport.reference_variance`, so a layer's peak height
+(:attr:`prex_ctrl.estimation.layers.LayerReport.reference_variance`, so a layer's peak height
 reads as its share of the turbulence), the significant peaks found at that offset (filled
 markers, coloured by the layer whose track they joined; grey: none; white: the static layer)
 and, for every detected layer, its track: the line from the centre to where its fitted
@@ -20,7 +20,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from numpy.typing import ArrayLike
 
-from prex_ctrl.estimation.layers.detection import LayerReport
+from prex_ctrl.estimation.layers import LayerReport
 
 __all__ = ["montage_lags", "plot_layer_montage"]
 
@@ -62,7 +62,7 @@ def plot_layer_montage(
         Covariance maps, (m/m)^2 (:func:`prex_ctrl.estimation.covariance.covariance_maps`), one per
         offset of ``lags_frames``; centre = zero separation.
     lags_frames : sequence of int
-        Offsets, frames, as given to :func:`prex_ctrl.estimation.layers.detection.detect_layers`
+        Offsets, frames, as given to :func:`prex_ctrl.estimation.layers.detect_layers`
         (with the zero offset it adds, i.e. the offsets of ``report.lags``).
     report : LayerReport
         The detection on the same data.

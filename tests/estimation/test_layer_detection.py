@@ -26,7 +26,7 @@ import pytest
 from hil_sim.plant import HILPlant
 from prex_ctrl.config import load_config
 from prex_ctrl.estimation.covariance import covariance_maps
-from prex_ctrl.estimation.layers.detection import (
+from prex_ctrl.estimation.layers import (
     CLASS_MULTIPLE,
     CLASS_NONE,
     CLASS_SINGLE,
@@ -36,8 +36,8 @@ from prex_ctrl.estimation.layers.detection import (
     default_layer_lags,
     detect_layers,
     detect_layers_from_maps,
-    fit_gaussians_2d,
 )
+from prex_ctrl.estimation.gaussian_fit import fit_gaussians_2d
 from prex_ctrl.estimation.pol import pol_slopes_batch
 from prex_ctrl.estimation.wind_fit import (
     QUALITY_AT_EDGE,
