@@ -40,11 +40,11 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from prex_ctrl.validation import positive_finite
 from prex_ctrl.estimation.piston import PistonPredictor
+from prex_ctrl.estimation.pol import PolSlopeReconstructor
 from prex_ctrl.estimation.wind_fit import QUALITY_OK, WindEstimate
 from prex_ctrl.estimation.wind_fit_runner import FitResult, WindFitTask, make_fit_runner
 from prex_ctrl.estimation.wind_kalman import WindKalman, WindState, wind_direction_deg
@@ -121,35 +121,6 @@ def majority_quality(qualities: list[str]) -> str:
     return max(dict.fromkeys(others), key=others.count)
 
 
-@njit(cache=True, nogil=True)
-def _pol_and_tip_tilt(res_flat, applied, im_t, take, pol, tt):  # pragma: no cover - numba
-    """POL slopes and global tip/tilt of one frame of every telescope, written in place.
-
-    ``pol[t, j] = res_flat[t, take[j]] + sum_a applied[t, a] im_t[a, j]`` (Perera et al. 2021,
-    eq. 1: residual plus the interaction matrix times the commands applied), into the POL
-    ring's slot of this frame; ``tt[t] = (mean x, mean y)`` of ``pol[t]`` over its V x- and V
-    y-slopes, NaN slopes left out (``nanmean``); 0 where the mean is not finite (no slope left,
-    or an inf).
-    """
-    nt, two_v = pol.shape
-    v = two_v // 2
-    na = applied.shape[1]
-    for t in range(nt):
-        for axis in range(2):
-            total = 0.0
-            used = 0
-            for j in range(axis * v, (axis + 1) * v):
-                value = res_flat[t, take[j]]
-                for a in range(na):
-                    value += applied[t, a] * im_t[a, j]
-                pol[t, j] = value
-                if not np.isnan(value):
-                    total += value
-                    used += 1
-            mean = total / used if used else np.nan
-            tt[t, axis] = mean if np.isfinite(mean) else 0.0
-
-
 class PrexPipeline:
     """Streaming P-REx: POL, tip/tilt, periodic wind fit + Kalman, piston prediction, for n telescopes.
 
@@ -158,7 +129,7 @@ class PrexPipeline:
     n_telescopes : int
         Number of telescopes (all with the same WFS, IM and loop delay).
     interaction_matrix : array_like, shape (2 V, A)
-        Slopes (m/m) per unit command, rows in DESIGN.md order.
+        Slopes (m/m) per unit command, rows in the order of ``docs/conventions.md``.
     subap_mask : array_like of bool, shape (N, N)
         Valid subapertures (V).
     loop_delay_frames : int
@@ -239,14 +210,12 @@ class PrexPipeline:
             raise ValueError(f"subap_mask must be a square boolean (N, N) array, got {mask.dtype} {mask.shape}")
         self._mask = mask.copy()
         self._n = mask.shape[0]
-        self._iy, self._ix = np.nonzero(mask)
-        v = self._iy.size
+        v = int(np.count_nonzero(mask))
         self._v = v
         im = interaction_matrix.toarray() if hasattr(interaction_matrix, "toarray") else interaction_matrix
         im = np.asarray(im, dtype=np.float64)
         if im.ndim != 2 or im.shape[0] != 2 * v:
             raise ValueError(f"interaction_matrix must have shape ({2 * v}, A), got {im.shape}")
-        self._im_t = np.ascontiguousarray(im.T)  # (A, 2V): V @ IM.T for all telescopes at once
         self._a = im.shape[1]
         if isinstance(loop_delay_frames, bool) or not isinstance(loop_delay_frames, (int, np.integer)) \
                 or loop_delay_frames < 0:
@@ -282,9 +251,8 @@ class PrexPipeline:
         self._lead = float(lead_frames)
         if not (math.isfinite(self._lead) and self._lead >= 0.0):
             raise ValueError(f"lead_frames must be a finite number >= 0, got {lead_frames!r}")
-        # Flat index of the valid x- then y-slopes inside one telescope's (2, N, N) frame.
-        flat = self._iy * self._n + self._ix
-        self._take = np.concatenate([flat, flat + self._n * self._n])
+        # The per-frame POL + tip/tilt of all telescopes; "first": V[0] stands in for V[-k .. -1].
+        self._pol = PolSlopeReconstructor(im, self._mask, self._k, "first", n_telescopes=self._n_tel)
         self._predictor = PistonPredictor(self._n_tel, self._dt, leak_tau_s)
         # Ring of W + D + 1 slots: the window being fitted stays intact until collected.
         task = WindFitTask(self._n_tel, self._window, self._window + self._delay + 1, self._mask,
@@ -371,7 +339,7 @@ class PrexPipeline:
 
     def reset(self) -> None:
         """Forget the telemetry, the winds and the pistons."""
-        self._cmd_ring = np.zeros((max(self._k, 1), self._n_tel, self._a))
+        self._pol.reset()
         self._runner.discard_pending()
         self._runner.ring[:] = np.nan
         self._pending: tuple[int, int, float] | None = None  # (ticket, frames at apply, window end time)
@@ -425,21 +393,13 @@ class PrexPipeline:
         cmd = np.asarray(commands, dtype=np.float64)
         if cmd.shape != (nt, self._a):
             raise ValueError(f"commands must have shape ({nt}, {self._a}), got {cmd.shape}")
-        k, count = self._k, self._count
-        if k == 0:
-            applied = cmd
-        else:
-            if count == 0:
-                self._cmd_ring[:] = cmd  # V[0] stands in for V[-k .. -1] (PolSlopeReconstructor "first")
-            applied = self._cmd_ring[count % k]  # V[n - k]: read by the kernel before V[n] replaces it
+        count = self._count
         ring = self._runner.ring
         tt = self._tt
         # One compiled call instead of ~10 numpy ones: the loop wakes from a sleep for every frame,
-        # and after a wake-up each interpreted call costs several times its warm price.
-        _pol_and_tip_tilt(res.reshape(nt, 2 * n * n), applied, self._im_t, self._take,
-                          ring[:, count % ring.shape[1], :], tt)
-        if k:
-            self._cmd_ring[count % k] = cmd
+        # and after a wake-up each interpreted call is slower than warm; the POL goes straight
+        # into this frame's slot of the fit's ring.
+        self._pol.step(res.reshape(nt, 2 * n * n), cmd, ring[:, count % ring.shape[1], :], tt)
         self._count = count + 1
         self._since_fit += 1
         if self._count >= self._window and self._since_fit >= self._every:

@@ -10,7 +10,7 @@ emitted with frame n and k the loop delay in frames (the commands of frame n
 act from the measurement of frame n + k on).  Sec. 3: the global tip/tilt of
 a frame is the mean POL slope over the pupil.
 
-Conventions (DESIGN.md): slopes (2, N, N) per frame, [0] = x (along columns),
+Conventions (``docs/conventions.md``): slopes (2, N, N) per frame, [0] = x (along columns),
 [1] = y (along rows), NaN outside ``subap_mask``; IM rows are the x-slopes of
 the valid subapertures in row-major order, then the y-slopes.
 
@@ -28,7 +28,10 @@ import math
 from typing import Literal
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
+
+from prex_ctrl.validation import integer_at_least
 
 __all__ = [
     "ARCSEC_RAD",
@@ -100,24 +103,60 @@ def _check_initial(initial: str) -> str:
 # --------------------------------------------------------------------------- POL
 
 
+@njit(cache=True, nogil=True)
+def _pol_and_tip_tilt(res_flat, applied, im_t, take, pol, tt):  # pragma: no cover - numba
+    """POL slopes and global tip/tilt of one frame of every telescope, written in place.
+
+    ``pol[t, j] = res_flat[t, take[j]] + sum_a applied[t, a] im_t[a, j]`` (Perera et al. 2021,
+    eq. 1: residual plus the interaction matrix times the commands applied); ``tt[t] = (mean x,
+    mean y)`` of ``pol[t]`` over its V x- and V y-slopes, NaN slopes left out (``nanmean``);
+    0 where the mean is not finite (no slope left, or an inf).  Nothing is allocated: the
+    caller owns ``pol`` (n_tel, 2V) and ``tt`` (n_tel, 2), e.g. a slot of its POL ring.
+    """
+    nt, two_v = pol.shape
+    v = two_v // 2
+    na = applied.shape[1]
+    for t in range(nt):
+        for axis in range(2):
+            total = 0.0
+            used = 0
+            for j in range(axis * v, (axis + 1) * v):
+                value = res_flat[t, take[j]]
+                for a in range(na):
+                    value += applied[t, a] * im_t[a, j]
+                pol[t, j] = value
+                if not np.isnan(value):
+                    total += value
+                    used += 1
+            mean = total / used if used else np.nan
+            tt[t, axis] = mean if np.isfinite(mean) else 0.0
+
+
 class PolSlopeReconstructor:
     """Streaming POL slopes, S_pol[n] = S_res[n] + IM @ V[n - k] (Perera et al. 2021, eq. 1).
+
+    The per-frame POL of the controller: :class:`~prex_ctrl.estimation.pipeline.PrexPipeline`
+    owns one for all its telescopes and calls :meth:`step` every AO frame.
 
     Parameters
     ----------
     interaction_matrix : array_like or scipy.sparse matrix, shape (2 V, A)
-        Slopes (m/m) per unit command, rows in DESIGN.md order.
+        Slopes (m/m) per unit command, rows in the order of ``docs/conventions.md``
+        (kept dense: the per-frame kernel runs over all its entries).
     subap_mask : array_like of bool, shape (N, N)
         Valid subapertures (V of them).
     loop_delay_frames : int
         k >= 0: commands emitted with frame n act on frame n + k.
     initial : {"first", "zeros", "nan"}
         Stand-in for V[n - k] during the first k frames (module docstring).
+    n_telescopes : int, default 1
+        Telescopes sharing the WFS, IM and delay, processed together.
 
     Notes
     -----
-    Keeps a ring buffer of the last k command vectors; one matrix-vector
-    product per frame.  :attr:`valid` tells whether the last frame had its
+    Keeps a ring of the last k command vectors of every telescope; per frame
+    one compiled call (:meth:`step`) forms the POL slopes and the tip/tilt
+    without allocating.  :attr:`valid` tells whether the last frame had its
     true V[n - k].
     """
 
@@ -127,20 +166,39 @@ class PolSlopeReconstructor:
         subap_mask: ArrayLike,
         loop_delay_frames: int,
         initial: Literal["first", "zeros", "nan"] = "first",
+        *,
+        n_telescopes: int = 1,
     ) -> None:
         self._mask = _check_mask(subap_mask)
         self._n = self._mask.shape[0]
         self._n_valid = int(self._mask.sum())
-        self._im = _check_im(interaction_matrix, self._n_valid)
+        im = _check_im(interaction_matrix, self._n_valid)
+        dense = im.toarray() if hasattr(im, "toarray") else im
+        self._im_t = np.ascontiguousarray(dense.T)  # (A, 2V): the kernel's inner loop runs along rows
         self._k = _check_delay(loop_delay_frames)
         self._initial = _check_initial(initial)
-        self._iy, self._ix = np.nonzero(self._mask)
+        self._n_tel = integer_at_least(n_telescopes, "n_telescopes", 1)
+        iy, ix = np.nonzero(self._mask)
+        # Flat index of the valid x- then y-slopes inside one telescope's (2, N, N) frame.
+        flat = iy * self._n + ix
+        self._take = np.concatenate([flat, flat + self._n * self._n]).astype(np.int64)
+        # Shapes of one call of update(): a single telescope drops its leading axis.
+        single = self._n_tel == 1
+        self._frame_shape = (2, self._n, self._n) if single else (self._n_tel, 2, self._n, self._n)
+        self._command_shape = (self.n_commands,) if single else (self._n_tel, self.n_commands)
+        self._pol = np.empty((self._n_tel, 2 * self._n_valid))
+        self._tt = np.empty((self._n_tel, 2))
         self.reset()
 
     @property
     def n_commands(self) -> int:
         """A, the command vector length."""
-        return int(self._im.shape[1])
+        return int(self._im_t.shape[0])
+
+    @property
+    def n_telescopes(self) -> int:
+        """Telescopes processed per frame."""
+        return self._n_tel
 
     @property
     def loop_delay_frames(self) -> int:
@@ -159,52 +217,73 @@ class PolSlopeReconstructor:
 
     def reset(self) -> None:
         """Forget the command history."""
-        self._history = np.zeros((max(self._k, 1), self.n_commands))
+        # Zeros stand in for V[n - k], n < k, unless "first" fills the ring with V[0].
+        self._history = np.zeros((max(self._k, 1), self._n_tel, self.n_commands))
         self._count = 0
 
-    def update(self, residual_slopes: ArrayLike, commands: ArrayLike) -> NDArray[np.float64]:
-        """POL slopes of the next frame.
+    def step(self, residual_flat: NDArray[np.float64], commands: NDArray[np.float64],
+             pol_out: NDArray[np.float64], tt_out: NDArray[np.float64]) -> None:
+        """One frame of every telescope, written into ``pol_out`` and ``tt_out`` (the per-frame path).
 
         Parameters
         ----------
-        residual_slopes : array_like, shape (2, N, N)
+        residual_flat : ndarray of float64, shape (n_telescopes, 2 N N)
+            S_res[n] of each telescope, its (2, N, N) frame flattened, m/m.
+        commands : ndarray of float64, shape (n_telescopes, A)
+            V[n], the commands emitted with this frame.
+        pol_out : ndarray of float64, shape (n_telescopes, 2 V)
+            Receives S_pol[n] of the valid subapertures, x-slopes then y-slopes, m/m.
+        tt_out : ndarray of float64, shape (n_telescopes, 2)
+            Receives the global tip/tilt, the mean POL x- and y-slope, m/m (0 where not
+            finite, see :func:`_pol_and_tip_tilt`).
+
+        Notes
+        -----
+        No checks and no allocation: the caller validates its inputs once.  With
+        ``initial="nan"`` the first k frames are formed with flat mirrors; :attr:`valid`
+        (or :meth:`update`) tells they are not to be used.
+        """
+        k, count = self._k, self._count
+        if k == 0:
+            applied = commands
+        else:
+            if count == 0 and self._initial == "first":
+                self._history[:] = commands  # V[0] stands in for V[-k .. -1]
+            applied = self._history[count % k]  # V[n - k]: read by the kernel before V[n] replaces it
+        _pol_and_tip_tilt(residual_flat, applied, self._im_t, self._take, pol_out, tt_out)
+        if k:
+            self._history[count % k] = commands
+        self._count = count + 1
+
+    def update(self, residual_slopes: ArrayLike, commands: ArrayLike) -> NDArray[np.float64]:
+        """POL slopes of the next frame, checked and on the full grid.
+
+        Parameters
+        ----------
+        residual_slopes : array_like, shape (2, N, N), or (n_telescopes, 2, N, N)
             S_res[n], m/m; values outside the mask are ignored.
-        commands : array_like, shape (A,)
+        commands : array_like, shape (A,), or (n_telescopes, A)
             V[n], the commands emitted with this frame.
 
         Returns
         -------
-        ndarray, shape (2, N, N)
-            S_pol[n], m/m; NaN outside the mask (and where S_res is NaN).
+        ndarray, shape like ``residual_slopes``
+            S_pol[n], m/m; NaN outside the mask (and where S_res is NaN), and
+            everywhere during the first k frames with ``initial="nan"``.
         """
-        n = self._n
         res = _real_array("residual_slopes", residual_slopes)
-        if res.shape != (2, n, n):
-            raise ValueError(f"residual_slopes: expected shape (2, {n}, {n}), got {res.shape}")
+        if res.shape != self._frame_shape:
+            raise ValueError(f"residual_slopes: expected shape {self._frame_shape}, got {res.shape}")
         cmd = _real_array("commands", commands)
-        if cmd.shape != (self.n_commands,):
-            raise ValueError(f"commands: expected shape ({self.n_commands},), got {cmd.shape}")
-        k, count = self._k, self._count
-        if k == 0:
-            applied = cmd
-        elif count >= k:
-            applied = self._history[count % k]  # V[n - k], about to be overwritten by V[n]
-        elif self._initial == "first":
-            applied = self._history[0] if count > 0 else cmd
-        else:
-            applied = None
-        out = np.full((2, n, n), np.nan)
-        if applied is not None or self._initial == "zeros":
-            dm = self._im @ applied if applied is not None else np.zeros(2 * self._n_valid)
-            v = self._n_valid
-            out[0, self._iy, self._ix] = res[0, self._iy, self._ix] + dm[:v]
-            out[1, self._iy, self._ix] = res[1, self._iy, self._ix] + dm[v:]
-        if k > 0:
-            if count == 0 and self._initial == "first":
-                self._history[:] = cmd  # V[0] stands in for V[-k .. -1]
-            self._history[count % k] = cmd
-        self._count = count + 1
-        return out
+        if cmd.shape != self._command_shape:
+            raise ValueError(f"commands: expected shape {self._command_shape}, got {cmd.shape}")
+        nt, cells = self._n_tel, 2 * self._n * self._n
+        self.step(np.ascontiguousarray(res).reshape(nt, cells), np.ascontiguousarray(cmd).reshape(nt, -1),
+                  self._pol, self._tt)
+        out = np.full((nt, cells), np.nan)
+        if self._initial != "nan" or self.valid:
+            out[:, self._take] = self._pol
+        return out.reshape(self._frame_shape)
 
 
 def pol_slopes_batch(
