@@ -32,6 +32,7 @@ from prex_ctrl.estimation.spectra import (
     default_nperseg,
     piston_trend_17_3,
     psd,
+    reverse_cumulative_rms,
     turnover_frequency,
 )
 
@@ -347,7 +348,7 @@ def plot_reverse_cumulative(comparison: PrexComparison, path: str | PathLike[str
     labels = {"opd": _ref_label(c.reference), "prex": "P-REx OPD", "residual": "residual"}
     for b, ax in enumerate(axes):
         for key, p in series.items():
-            curve = np.array([rms_above(f, p[b], fi) for fi in f])
+            curve = reverse_cumulative_rms(f, p[b])
             ax.loglog(f, curve * 1e9, color=_COLOURS[key], lw=1.0,
                       label=f"{labels[key]}: {c.rms_1hz_m[key][b] * 1e9:.0f} nm above 1 Hz")
             ax.plot([RMS_FREQUENCY_HZ], [c.rms_1hz_m[key][b] * 1e9], "o", color=_COLOURS[key], ms=3)
