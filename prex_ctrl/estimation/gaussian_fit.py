@@ -12,7 +12,7 @@ inside them.
 
 - :func:`fit_gaussian_2d`: one Gaussian on a constant, widths > 0 (the
   sub-subaperture peak position of :mod:`prex_ctrl.estimation.wind_fit`); the same
-  answer as ``scipy.optimize.curve_fit`` at ~1 % of its cost.
+  answer as ``scipy.optimize.curve_fit`` at a small fraction of its cost.
 - :func:`fit_gaussians_2d`: K Gaussians, optionally on a plane, widths
   bounded (blended peaks, :mod:`prex_ctrl.estimation.layers.deblend`).
 - :func:`lm_fit_gaussians`: the numba kernel itself, for other numba

@@ -3,6 +3,7 @@
 Per AO frame ``n`` and telescope ``i`` (Perera et al. 2021, secs. 2-4)::
 
     S_pol[n]  = S_res[n] + IM @ V[n - k]             POL slopes (eq. 1), all telescopes in one compiled call
+                                                     (:class:`~prex_ctrl.estimation.pol.PolSlopeReconstructor`)
     tt[n]     = mean over the valid subapertures     global tip/tilt (sec. 3)
     ring      <- S_pol[n]                            the last ``wind_window_s`` of POL frames
     every ``wind_every_s`` (once the ring is full), on the window ending at frame n:
@@ -19,8 +20,8 @@ Before the first wind the increments are zero (the pistons stay at 0): the tweet
 to say and its gate is closed anyway.
 
 The per-frame part allocates almost nothing: the telemetry of the telescopes is gathered into one
-``(n_tel, 2V)`` block by a precomputed flat index, the command history is a ring of
-``(k, n_tel, A)``, the POL ring stores only the valid subapertures ``(n_tel, W, 2V)``; the full
+``(n_tel, 2V)`` block by a precomputed flat index, the command history is the POL
+reconstructor's ring of ``(k, n_tel, A)``, the POL ring stores only the valid subapertures ``(n_tel, W, 2V)``; the full
 ``(T, 2, N, N)`` grids the wind fit wants are built only when it runs (amortised, see
 :attr:`PrexPipeline.last_fit_s`).
 
@@ -42,7 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from prex_ctrl.validation import positive_finite
+from prex_ctrl.validation import integer_at_least, non_negative_finite, positive_finite
 from prex_ctrl.estimation.piston import PistonPredictor
 from prex_ctrl.estimation.pol import PolSlopeReconstructor
 from prex_ctrl.estimation.wind_fit import QUALITY_OK, WindEstimate
@@ -157,7 +158,7 @@ class PrexPipeline:
     fit_delay_s : float, default 0
         Time from the end of a fit's window to the frame its wind takes effect, s (rounded to
         frames, ``D``; less than ``wind_every_s``). 0: the frame that completes the window.
-        A worker process needs ``D`` frames to fit while the loop goes on (~0.1 s).
+        A worker process needs ``D`` frames to fit while the loop goes on.
     fit_runner : {"inline", "process"}, default "inline"
         Where the fit is computed (:func:`~prex_ctrl.estimation.wind_fit_runner.make_fit_runner`); with
         ``"process"`` call :meth:`close` (or use ``with``) to stop the worker.
@@ -202,9 +203,7 @@ class PrexPipeline:
         fit_runner_options: dict | None = None,
         fit_history_limit: int | None = None,
     ) -> None:
-        if isinstance(n_telescopes, bool) or not isinstance(n_telescopes, (int, np.integer)) or n_telescopes < 1:
-            raise ValueError(f"n_telescopes must be a positive integer, got {n_telescopes!r}")
-        self._n_tel = int(n_telescopes)
+        self._n_tel = integer_at_least(n_telescopes, "n_telescopes", 1)
         mask = np.asarray(subap_mask)
         if mask.ndim != 2 or mask.shape[0] != mask.shape[1] or mask.dtype != np.bool_:
             raise ValueError(f"subap_mask must be a square boolean (N, N) array, got {mask.dtype} {mask.shape}")
@@ -217,10 +216,7 @@ class PrexPipeline:
         if im.ndim != 2 or im.shape[0] != 2 * v:
             raise ValueError(f"interaction_matrix must have shape ({2 * v}, A), got {im.shape}")
         self._a = im.shape[1]
-        if isinstance(loop_delay_frames, bool) or not isinstance(loop_delay_frames, (int, np.integer)) \
-                or loop_delay_frames < 0:
-            raise ValueError(f"loop_delay_frames must be an integer >= 0, got {loop_delay_frames!r}")
-        self._k = int(loop_delay_frames)
+        self._k = integer_at_least(loop_delay_frames, "loop_delay_frames", 0)
         self._rate = positive_finite(frame_rate_hz, "frame_rate_hz", "Hz")
         self._dt = 1.0 / self._rate
         self._pitch = positive_finite(pitch_m, "pitch_m", "m")
@@ -233,24 +229,17 @@ class PrexPipeline:
             self._analysis = am
         self._window = max(int(round(positive_finite(wind_window_s, "wind_window_s", "s") * self._rate)), 8)
         self._every = max(int(round(positive_finite(wind_every_s, "wind_every_s", "s") * self._rate)), 1)
-        if not (math.isfinite(fit_delay_s) and fit_delay_s >= 0.0):
-            raise ValueError(f"fit_delay_s must be a finite number of seconds >= 0, got {fit_delay_s!r}")
-        self._delay = int(round(fit_delay_s * self._rate))
+        self._delay = int(round(non_negative_finite(fit_delay_s, "fit_delay_s", "s") * self._rate))
         if self._delay >= self._every:
             raise ValueError(f"fit_delay_s = {fit_delay_s} s ({self._delay} frames) must be shorter than "
                              f"wind_every_s ({self._every} frames): one fit at a time")
-        if fit_history_limit is not None and (isinstance(fit_history_limit, bool)
-                                              or not isinstance(fit_history_limit, (int, np.integer))
-                                              or fit_history_limit < 1):
-            raise ValueError(f"fit_history_limit must be None or an integer >= 1, got {fit_history_limit!r}")
-        self._fit_history_limit = None if fit_history_limit is None else int(fit_history_limit)
+        self._fit_history_limit = (None if fit_history_limit is None
+                                   else integer_at_least(fit_history_limit, "fit_history_limit", 1))
         self._kalman_options = dict(kalman_options or {})
         self._sigma_floor = float(sigma_floor_m_s)
         self._wind_options = dict(wind_options or {})
         self._leak_tau = leak_tau_s
-        self._lead = float(lead_frames)
-        if not (math.isfinite(self._lead) and self._lead >= 0.0):
-            raise ValueError(f"lead_frames must be a finite number >= 0, got {lead_frames!r}")
+        self._lead = non_negative_finite(lead_frames, "lead_frames", "frames")
         # The per-frame POL + tip/tilt of all telescopes; "first": V[0] stands in for V[-k .. -1].
         self._pol = PolSlopeReconstructor(im, self._mask, self._k, "first", n_telescopes=self._n_tel)
         self._predictor = PistonPredictor(self._n_tel, self._dt, leak_tau_s)

@@ -1,7 +1,7 @@
 """P-REx piston prediction: per-telescope piston increments from tip/tilt and wind, and OPDs.
 
-Derivation of the sign (frozen flow, DESIGN.md)
------------------------------------------------
+Derivation of the sign (frozen flow, ``docs/conventions.md``)
+------------------------------------------------------------
 Taylor's frozen flow moves the wavefront (OPD) ``W`` of a single layer rigidly with
 the wind velocity ``v``::
 
@@ -40,7 +40,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from prex_ctrl.validation import positive_finite
+from prex_ctrl.validation import integer_at_least, positive_finite
 
 __all__ = [
     "piston_increments",
@@ -66,7 +66,7 @@ def piston_increments(
 ) -> NDArray[np.float64]:
     """Piston increment of one telescope per frame, ``dP[n] = -(tip[n] vx + tilt[n] vy) dt``.
 
-    Eq. 2 of Perera et al. (2021) with the frozen-flow sign of DESIGN.md (derived in the
+    Eq. 2 of Perera et al. (2021) with the frozen-flow sign of ``docs/conventions.md`` (derived in the
     module docstring): for ``W(x, t + dt) = W(x - v dt, t)`` the pupil-mean piston changes
     by ``-v . <grad W> dt``.
 
@@ -159,9 +159,7 @@ class PistonPredictor:
     """
 
     def __init__(self, n_telescopes: int, dt_s: float, tau_s: float | None = None) -> None:
-        if isinstance(n_telescopes, bool) or not isinstance(n_telescopes, (int, np.integer)) or n_telescopes < 1:
-            raise ValueError(f"n_telescopes must be a positive integer, got {n_telescopes!r}")
-        self._n = int(n_telescopes)
+        self._n = integer_at_least(n_telescopes, "n_telescopes", 1)
         self._dt = _check_dt(dt_s)
         if tau_s is None:
             self._tau = math.inf
@@ -289,9 +287,7 @@ def baseline_pairs(n_telescopes: int) -> list[tuple[int, int]]:
     For 4 telescopes: (0,1), (0,2), (0,3), (1,2), (1,3), (2,3), i.e. U1U2, U1U3, U1U4, U2U3,
     U2U4, U3U4 at the VLTI.
     """
-    if isinstance(n_telescopes, bool) or not isinstance(n_telescopes, (int, np.integer)) or n_telescopes < 1:
-        raise ValueError(f"n_telescopes must be a positive integer, got {n_telescopes!r}")
-    return list(combinations(range(int(n_telescopes)), 2))
+    return list(combinations(range(integer_at_least(n_telescopes, "n_telescopes", 1)), 2))
 
 
 def opd_from_pistons(

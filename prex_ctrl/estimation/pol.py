@@ -20,6 +20,14 @@ recording that starts inside a running loop, where the integrator's commands
 change little over k frames; ``"zeros"`` uses flat mirrors - right when the
 loop itself starts with the recording; ``"nan"`` returns NaN slopes for those
 frames, which the covariance maps then skip like any missing frame.
+
+Two forms of the same equation live here: :func:`pol_slopes_batch` for a
+recording (one matrix product over all frames, sparse IMs kept sparse) and
+:class:`PolSlopeReconstructor` for the controller, one frame at a time: its
+:meth:`~PolSlopeReconstructor.step` is one compiled, allocation-free call
+that also forms the tip/tilt, and
+:class:`~prex_ctrl.estimation.pipeline.PrexPipeline` runs it every AO frame.
+The two agree to round-off (the tests check it).
 """
 
 from __future__ import annotations

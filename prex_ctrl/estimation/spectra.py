@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import signal
 
-from prex_ctrl.validation import positive_finite
+from prex_ctrl.validation import non_negative_finite, positive_finite
 
 __all__ = [
     "default_nperseg",
@@ -279,10 +279,8 @@ def turnover_frequency(
     _, po = _spectrum(fa, psd_opd, "psd_opd")
     if pr.ndim != 1 or po.ndim != 1:
         raise ValueError(f"psd_residual and psd_opd must be 1-D, got {pr.shape} and {po.shape}")
-    if not (bins_per_decade > 0 and math.isfinite(bins_per_decade)):
-        raise ValueError(f"bins_per_decade must be positive, got {bins_per_decade!r}")
-    if not (hold_decades >= 0 and math.isfinite(hold_decades)):
-        raise ValueError(f"hold_decades must be >= 0, got {hold_decades!r}")
+    positive_finite(bins_per_decade, "bins_per_decade", "")
+    non_negative_finite(hold_decades, "hold_decades", "decades")
     sel = fa > 0
     if f_min is not None:
         sel &= fa >= float(f_min)
@@ -316,9 +314,7 @@ def turnover_frequency(
 
 
 def _trend(f: ArrayLike, f_ref: float, level_ref: float, exponent: float) -> NDArray[np.float64]:
-    f_ref = float(f_ref)
-    if not (math.isfinite(f_ref) and f_ref > 0):
-        raise ValueError(f"f_ref must be a positive frequency in Hz, got {f_ref!r}")
+    f_ref = positive_finite(f_ref, "f_ref", "Hz")
     level_ref = float(level_ref)
     if not math.isfinite(level_ref):
         raise ValueError(f"level_ref must be finite, got {level_ref!r}")

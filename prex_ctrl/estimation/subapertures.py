@@ -24,6 +24,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.ndimage import binary_erosion
 
+from prex_ctrl.validation import integer_at_least
+
 __all__ = ["fully_illuminated_mask", "illuminated_centroids"]
 
 
@@ -109,8 +111,7 @@ def illuminated_centroids(
         Lit fraction of each square, in [0, 1].
     """
     mask = _check_pupil(subap_mask, diameter_m, obstruction_m)
-    if isinstance(supersampling, bool) or not isinstance(supersampling, (int, np.integer)) or supersampling < 1:
-        raise ValueError(f"supersampling: expected an integer >= 1, got {supersampling!r}")
+    integer_at_least(supersampling, "supersampling", 1)
     n, s = mask.shape[0], int(supersampling)
     # Sample positions inside one square, in subapertures from its centre; the grid's centre
     # is the pupil's centre, at (N - 1) / 2 in subaperture indices.

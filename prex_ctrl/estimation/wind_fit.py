@@ -19,7 +19,7 @@ of the displacement against dt through the origin:
 with D_l = delta_l * pitch and sigma_D,l from the fit's covariance.  The
 Gaussian fit is the Levenberg-Marquardt solver of
 :mod:`prex_ctrl.estimation.gaussian_fit` (compiled with numba): the same answer as
-``scipy.optimize.curve_fit`` (the tests check it) at ~1 % of its cost.
+``scipy.optimize.curve_fit`` (the tests check it) at a small fraction of its cost.
 :func:`fit_gaussian_2d` is re-exported from there.
 
 Choices beyond the paper, each for a failure seen on synthetic frozen flow:
@@ -57,6 +57,7 @@ from numpy.typing import ArrayLike, NDArray
 from prex_ctrl.estimation.covariance import batch_maps, check_lags, separation_offsets
 from prex_ctrl.estimation.gaussian_fit import fit_gaussian_2d
 from prex_ctrl.estimation.peaks import fit_peak, interior_mask, local_maxima
+from prex_ctrl.validation import positive_finite
 
 __all__ = [
     "QUALITIES",
@@ -557,10 +558,8 @@ def fit_wind(
     lags = check_lags(lags_frames)
     if lags.size != images.shape[0]:
         raise ValueError(f"lags_frames: expected {images.shape[0]} offsets (one per map), got {lags.size}")
-    if not (frame_rate_hz > 0 and math.isfinite(frame_rate_hz)):
-        raise ValueError(f"frame_rate_hz: expected a positive number, got {frame_rate_hz!r}")
-    if not (pitch_m > 0 and math.isfinite(pitch_m)):
-        raise ValueError(f"pitch_m: expected a positive number, got {pitch_m!r}")
+    positive_finite(frame_rate_hz, "frame_rate_hz", "Hz")
+    positive_finite(pitch_m, "pitch_m", "m")
     centre = (images.shape[1] - 1) // 2
     if separation_offsets is None:
         offsets = np.zeros((2,) + images.shape[1:])
@@ -707,10 +706,8 @@ def estimate_wind(
         "ok" or "multiple strong layers".  Strengths refer to the slope
         variance of the unbinned frames.
     """
-    if not (frame_rate_hz > 0 and math.isfinite(frame_rate_hz)):
-        raise ValueError(f"frame_rate_hz: expected a positive number, got {frame_rate_hz!r}")
-    if not (pitch_m > 0 and math.isfinite(pitch_m)):
-        raise ValueError(f"pitch_m: expected a positive number, got {pitch_m!r}")
+    positive_finite(frame_rate_hz, "frame_rate_hz", "Hz")
+    positive_finite(pitch_m, "pitch_m", "m")
     if binning is None:
         binning = choose_binning(frame_rate_hz, pitch_m, max_speed_m_s, lags_frames)
     default_offsets = lags_frames is None
@@ -773,8 +770,8 @@ def _refine_slow(result: WindEstimate, estimate, n_frames: int, binning: int, lo
     2 s).  The new offsets stay within a quarter of the data, so that >= 3/4
     of the frames pair, and the peak's strength is checked again as usual
     (a decorrelating layer fades below ``min_peak_fraction``); the second
-    estimate replaces the first when it is "ok", or usable with the same verdict.  Costs a second set of maps
-    (~+0.5 ms for CIAO), for slow layers only.
+    estimate replaces the first when it is "ok", or usable with the same verdict.  Costs a second set of maps,
+    for slow layers only.
     """
     speed_subaps_per_frame = math.hypot(result.vx_m_s, result.vy_m_s) / result.pitch_m / result.frame_rate_hz
     if not speed_subaps_per_frame > 0 or speed_subaps_per_frame * longest_lag >= SLOW_REFINE_BELOW_SUBAPS:

@@ -1,8 +1,9 @@
 """Where P-REx's periodic wind fit runs: in the frame path, or in a worker process beside it.
 
 The wind fit (covariance maps of the last ``wind_window_s`` of POL slopes + the Gaussian fit,
-:func:`prex_ctrl.estimation.wind_fit.estimate_wind`, every telescope) costs 6-15 ms once a second; the
-rest of a frame costs ~0.1 ms. Run inside the frame path, it is the controller's p99 latency.
+:func:`prex_ctrl.estimation.wind_fit.estimate_wind`, every telescope) runs once a second and
+costs far more than the rest of a frame: run inside the frame path, it sets the controller's
+worst-case latency (measurements: ``benchmarks/``).
 A runner separates *when a fit is computed* from *when its result takes effect*:
 
     frame n      the window of frames n-W+1 .. n is complete: ``submit(n)``
@@ -21,10 +22,9 @@ Runners
     The POL ring lives in POSIX shared memory (:class:`multiprocessing.shared_memory.SharedMemory`);
     a spawned worker process (``os.nice`` +``nice``, so on a loaded machine the frame path wins
     the CPU) fits the window in place and sends back the estimates over a pipe. Nothing but
-    the frame index crosses to the worker, so ``submit`` costs a few microseconds. A thread
-    was measured and rejected: the fit's Python and numpy code holds the GIL for
-    milliseconds at a time (2.5 ms p99 lateness of a 2 ms loop beside it, even with the numba
-    kernels ``nogil`` and a 0.1 ms switch interval).
+    the frame index crosses to the worker, so ``submit`` is cheap. A process rather than a
+    thread because the fit's Python and numpy code holds the GIL for long stretches, which
+    would delay the frame path beside it even with the numba kernels ``nogil``.
 
 The pipeline writes frame ``n`` into ring slot ``n mod C`` with ``C = W + D + 1`` slots: the
 window being fitted is not overwritten before it is collected, so the worker needs no lock.
@@ -36,7 +36,6 @@ loop never stops for want of a worker.
 
 from __future__ import annotations
 
-import math
 import multiprocessing
 import os
 import signal
@@ -51,6 +50,7 @@ from numpy.typing import NDArray
 from scipy.ndimage import gaussian_filter
 
 from prex_ctrl.estimation.wind_fit import WindEstimate, estimate_wind
+from prex_ctrl.validation import positive_finite
 
 __all__ = ["FIT_RUNNERS", "FitResult", "InlineFitRunner", "ProcessFitRunner", "WindFitTask", "fit_ring_window",
            "make_fit_runner", "warm_up_slopes"]
@@ -293,10 +293,8 @@ class ProcessFitRunner:
 
     def __init__(self, task: WindFitTask, *, start_timeout_s: float = 120.0, timeout_s: float = 5.0,
                  nice: int = 5) -> None:
-        if not (timeout_s > 0 and math.isfinite(timeout_s)):
-            raise ValueError(f"timeout_s must be a positive number of seconds, got {timeout_s!r}")
         self.task = task
-        self.timeout_s = float(timeout_s)
+        self.timeout_s = positive_finite(timeout_s, "timeout_s", "s")
         nbytes = int(np.prod(task.ring_shape)) * 8
         self._shm = SharedMemory(create=True, size=max(nbytes, 8))
         self.ring = np.ndarray(task.ring_shape, dtype=np.float64, buffer=self._shm.buf)

@@ -37,6 +37,8 @@ from filterpy.kalman import KalmanFilter
 from numpy.typing import ArrayLike, NDArray
 from scipy.stats import chi2
 
+from prex_ctrl.validation import integer_at_least, non_negative_finite, positive_finite
+
 __all__ = ["WindState", "WindKalman", "process_noise_from_variability", "wind_direction_deg"]
 
 
@@ -47,16 +49,13 @@ def process_noise_from_variability(rms_change_m_s: float, over_s: float) -> floa
     expected wind variability of ``rms_change_m_s`` over ``over_s`` gives ``q``. For instance
     0.5 m/s over 60 s gives q = 4.2e-3 (m/s)^2/s.
     """
-    s, t = float(rms_change_m_s), float(over_s)
-    if not (math.isfinite(s) and s >= 0):
-        raise ValueError(f"rms_change_m_s must be a finite non-negative speed (m/s), got {rms_change_m_s!r}")
-    if not (math.isfinite(t) and t > 0):
-        raise ValueError(f"over_s must be a positive duration (s), got {over_s!r}")
+    s = non_negative_finite(rms_change_m_s, "rms_change_m_s", "m/s")
+    t = positive_finite(over_s, "over_s", "s")
     return s * s / t
 
 
 def wind_direction_deg(vx: float, vy: float) -> float:
-    """Direction of ``(vx, vy)`` in degrees counter-clockwise from +x, in [0, 360) (DESIGN.md)."""
+    """Direction of ``(vx, vy)`` in degrees counter-clockwise from +x, in [0, 360) (``docs/conventions.md``)."""
     d = math.degrees(math.atan2(vy, vx)) % 360.0
     return 0.0 if d >= 360.0 else d  # -tiny % 360 rounds to 360.0
 
@@ -164,8 +163,7 @@ class WindKalman:
                 raise ValueError(f"{name} must be a finite non-negative number, got {value!r}")
         if not (0.0 < float(gate_probability) < 1.0):
             raise ValueError(f"gate_probability must be in (0, 1), got {gate_probability!r}")
-        if isinstance(n_consecutive, bool) or not isinstance(n_consecutive, (int, np.integer)) or n_consecutive < 1:
-            raise ValueError(f"n_consecutive must be a positive integer, got {n_consecutive!r}")
+        integer_at_least(n_consecutive, "n_consecutive", 1)
         self._q = float(process_noise)
         self._drift = bool(drift)
         self._qa = float(drift_process_noise)

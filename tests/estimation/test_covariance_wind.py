@@ -20,7 +20,6 @@ from prex_ctrl.estimation.covariance import (
     covariance_maps,
     map_separations,
     separation_offsets,
-    zero_lag_variance,
 )
 from prex_ctrl.estimation.subapertures import illuminated_centroids
 from prex_ctrl.estimation.pol import (

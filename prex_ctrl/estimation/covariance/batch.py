@@ -73,6 +73,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from prex_ctrl.estimation.covariance.geometry import _check_mask, _check_slopes, _geometry, _Geometry, check_lags
+from prex_ctrl.validation import integer_at_least
 
 __all__ = [
     "CONSTANT_RELATIVE_VARIANCE",
@@ -389,9 +390,7 @@ def _check_batch(pol_slopes, subap_mask, lags_frames, binning):
     """Validated geometry, slopes (float64), lags (int64) and binning."""
     geom = _geometry(_check_mask(subap_mask))
     pol = _check_slopes("pol_slopes", pol_slopes, geom.n)
-    if isinstance(binning, bool) or not isinstance(binning, (int, np.integer)) or binning < 1:
-        raise ValueError(f"binning: expected an integer >= 1, got {binning!r}")
-    binning = int(binning)
+    binning = integer_at_least(binning, "binning", 1)
     if pol.shape[0] < binning:
         raise ValueError(f"pol_slopes: {pol.shape[0]} frames are fewer than one block of {binning}")
     lags = check_lags(lags_frames)

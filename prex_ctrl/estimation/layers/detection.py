@@ -75,7 +75,7 @@ from prex_ctrl.estimation.layers.tracks import find_tracks, static_layer, weight
 from prex_ctrl.estimation.layers.triage import relative_strengths, triage
 from prex_ctrl.estimation.peaks import interior_mask
 from prex_ctrl.estimation.wind_fit import choose_binning
-from prex_ctrl.validation import integer_at_least, positive_finite
+from prex_ctrl.validation import positive_finite
 
 __all__ = ["default_layer_lags", "detect_layers", "detect_layers_from_maps"]
 
@@ -468,10 +468,8 @@ def detect_layers(
     -------
     LayerReport
     """
-    if not (frame_rate_hz > 0 and math.isfinite(frame_rate_hz)):
-        raise ValueError(f"frame_rate_hz: expected a positive number, got {frame_rate_hz!r}")
-    if not (pitch_m > 0 and math.isfinite(pitch_m)):
-        raise ValueError(f"pitch_m: expected a positive number, got {pitch_m!r}")
+    positive_finite(frame_rate_hz, "frame_rate_hz", "Hz")
+    positive_finite(pitch_m, "pitch_m", "m")
     telescopes = _as_telescopes(pol_slopes)
     mask = np.asarray(subap_mask, dtype=bool)
     n_frames = min(t.shape[0] for t in telescopes)
