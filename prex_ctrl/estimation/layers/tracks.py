@@ -120,7 +120,7 @@ def weighted_velocity(dt, pos, err) -> tuple[float, float]:
 def static_layer(per_lag, moving_lags, dts, velocities, reference, min_distance, slow_radius, tol, pitch_m):
     """A peak near the centre at the longest offsets that no moving layer explains (step 6), or None.
 
-    ``per_lag`` are the per-map peaks (:class:`~prex_ctrl.estimation.layers.peaks.PeakPool`),
+    ``per_lag`` are the per-map peaks (:attr:`~prex_ctrl.estimation.layers.peaks.PeakPool.per_lag`),
     ``velocities`` the moving layers' (ux, uy), subapertures / s; the result's
     ``_lag`` is the map index it was found at, for the caller.
 
