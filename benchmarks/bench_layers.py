@@ -29,8 +29,8 @@ from timing import timed
 
 from hil_sim.plant import HILPlant
 from hil_sim.config import load_plant_config
-from prex_ctrl.estimation.covariance.maps import covariance_maps
-from prex_ctrl.estimation.layers.detection import (
+from prex_ctrl.estimation.covariance import covariance_maps
+from prex_ctrl.estimation.layers import (
     default_layer_lags,
     detect_layers,
     detect_layers_from_maps,

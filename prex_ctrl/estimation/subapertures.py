@@ -12,7 +12,7 @@ The bias has a simple first-order cause: a partly lit subaperture's slope is
 the mean gradient over its lit part, i.e. (for a smooth wavefront) the
 gradient at that part's centroid, which lies inside the pupil rather than at
 the square's centre. :func:`illuminated_centroids` gives those centroids, and
-:func:`prex_ctrl.estimation.covariance.maps.separation_offsets` turns them into the true
+:func:`prex_ctrl.estimation.covariance.separation_offsets` turns them into the true
 mean separation of each covariance-map pixel, so that the peak can be located
 in true separations and the partly lit subapertures (more pairs, less
 scatter) used without the bias.
@@ -23,6 +23,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.ndimage import binary_erosion
+
+from prex_ctrl.validation import integer_at_least
 
 __all__ = ["fully_illuminated_mask", "illuminated_centroids"]
 
@@ -109,8 +111,7 @@ def illuminated_centroids(
         Lit fraction of each square, in [0, 1].
     """
     mask = _check_pupil(subap_mask, diameter_m, obstruction_m)
-    if isinstance(supersampling, bool) or not isinstance(supersampling, (int, np.integer)) or supersampling < 1:
-        raise ValueError(f"supersampling: expected an integer >= 1, got {supersampling!r}")
+    integer_at_least(supersampling, "supersampling", 1)
     n, s = mask.shape[0], int(supersampling)
     # Sample positions inside one square, in subapertures from its centre; the grid's centre
     # is the pupil's centre, at (N - 1) / 2 in subaperture indices.

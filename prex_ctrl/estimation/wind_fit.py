@@ -6,7 +6,7 @@ the centre (slowly developing dome seeing stays at the centre) and not at the
 edge (few subaperture pairs there, so a large statistical error); it is then
 located to sub-subaperture precision by a 2-D Gaussian fit.  Under frozen
 flow, W(x, t + dt) = W(x - v dt, t), the peak sits at separation
-delta = +v dt (:mod:`prex_ctrl.estimation.covariance.maps`), so
+delta = +v dt (:mod:`prex_ctrl.estimation.covariance.batch`), so
 
     v = delta * pitch / dt,      dt = lag_frames / frame_rate.
 
@@ -19,7 +19,7 @@ of the displacement against dt through the origin:
 with D_l = delta_l * pitch and sigma_D,l from the fit's covariance.  The
 Gaussian fit is the Levenberg-Marquardt solver of
 :mod:`prex_ctrl.estimation.gaussian_fit` (compiled with numba): the same answer as
-``scipy.optimize.curve_fit`` (the tests check it) at ~1 % of its cost.
+``scipy.optimize.curve_fit`` (the tests check it) at a small fraction of its cost.
 :func:`fit_gaussian_2d` is re-exported from there.
 
 Choices beyond the paper, each for a failure seen on synthetic frozen flow:
@@ -54,8 +54,10 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from prex_ctrl.estimation.covariance.maps import batch_maps, check_lags, separation_offsets
-from prex_ctrl.estimation.gaussian_fit import POSITIVE_WIDTH, fit_gaussian_2d, lm_fit_gaussians
+from prex_ctrl.estimation.covariance import batch_maps, check_lags, separation_offsets
+from prex_ctrl.estimation.gaussian_fit import fit_gaussian_2d
+from prex_ctrl.estimation.peaks import fit_peak, interior_mask, local_maxima
+from prex_ctrl.validation import positive_finite
 
 __all__ = [
     "QUALITIES",
@@ -74,8 +76,6 @@ __all__ = [
     "estimate_wind",
     "fit_gaussian_2d",
     "fit_wind",
-    "interior_mask",
-    "local_maxima",
 ]
 
 QUALITY_OK = "ok"
@@ -218,147 +218,7 @@ def _no_wind(quality: str, lags=(), variance=math.nan, frame_rate=math.nan, pitc
     return WindEstimate(nan, nan, nan, nan, nan, nan, quality, [], tuple(lags), variance, frame_rate, pitch)
 
 
-# --------------------------------------------------------------------------- numba kernels
-
-
-@njit(cache=True)
-def local_maxima(image):
-    """Pixels >= all finite 8-neighbours and > at least one; sorted by value, descending.
-
-    ``image`` is a float64 map (NaN pixels are skipped and ignored as
-    neighbours).  Returns (rows, cols, values): int64, int64, float64 arrays.
-    """
-    rows, cols = image.shape
-    ri = np.empty(rows * cols, dtype=np.int64)
-    ci = np.empty(rows * cols, dtype=np.int64)
-    vals = np.empty(rows * cols)
-    m = 0
-    for i in range(rows):
-        for j in range(cols):
-            v = image[i, j]
-            if not np.isfinite(v):
-                continue
-            is_max = True
-            above_one = False
-            for di in range(-1, 2):
-                for dj in range(-1, 2):
-                    if di == 0 and dj == 0:
-                        continue
-                    a = i + di
-                    b = j + dj
-                    if a < 0 or a >= rows or b < 0 or b >= cols:
-                        continue
-                    w = image[a, b]
-                    if not np.isfinite(w):
-                        continue
-                    if w > v:
-                        is_max = False
-                    elif w < v:
-                        above_one = True
-            if is_max and above_one:
-                ri[m] = i
-                ci[m] = j
-                vals[m] = v
-                m += 1
-    order = np.argsort(-vals[:m])
-    return ri[:m][order], ci[:m][order], vals[:m][order]
-
-
-@njit(cache=True)
-def interior_mask(image, margin):
-    """Pixels whose (2 margin + 1)^2 neighbourhood is finite and inside the map.
-
-    ``image`` is a float64 map, ``margin`` an int; returns a bool array of its shape.
-    """
-    rows, cols = image.shape
-    out = np.zeros((rows, cols), dtype=np.bool_)
-    for i in range(margin, rows - margin):
-        for j in range(margin, cols - margin):
-            ok = True
-            for a in range(i - margin, i + margin + 1):
-                for b in range(j - margin, j + margin + 1):
-                    if not np.isfinite(image[a, b]):
-                        ok = False
-            out[i, j] = ok
-    return out
-
-
-@njit(cache=True)
-def _fit_window(image, offsets, row, col, half, max_iter):
-    """Gaussian fit on the finite pixels of the window around (row, col), in window coordinates.
-
-    Pixel (i, j) sits at (j - col + offsets[0, i, j], i - row + offsets[1, i, j]):
-    ``offsets`` (2, size, size) are the true minus grid separations
-    (:func:`prex_ctrl.estimation.covariance.maps.separation_offsets`; zeros for the grid).
-    Values are scaled to O(1) for the fit and back.  Returns (params, cov, ok).
-    """
-    size = image.shape[0]
-    r0, r1 = max(0, row - half), min(size, row + half + 1)
-    c0, c1 = max(0, col - half), min(size, col + half + 1)
-    m = (r1 - r0) * (c1 - c0)
-    x = np.empty(m)
-    y = np.empty(m)
-    z = np.empty(m)
-    n = 0
-    for i in range(r0, r1):
-        for j in range(c0, c1):
-            v = image[i, j]
-            if np.isfinite(v):
-                x[n] = j - col + offsets[0, i, j]
-                y[n] = i - row + offsets[1, i, j]
-                z[n] = v
-                n += 1
-    params = np.full(6, np.nan)
-    cov = np.full((6, 6), np.nan)
-    if n <= 6 or not np.isfinite(image[row, col]):
-        return params, cov, False
-    scale = 0.0
-    low = np.inf
-    for k in range(n):
-        scale = max(scale, abs(z[k]))
-        low = min(low, z[k])
-    if not scale > 0:
-        return params, cov, False
-    p0 = np.array([(image[row, col] - low) / scale, 0.0, 0.0, 1.0, 1.0, low / scale])
-    # one Gaussian on a constant, widths > 0
-    params, cov, status = lm_fit_gaussians(
-        x[:n], y[:n], z[:n] / scale, p0, 1, False, max_iter, POSITIVE_WIDTH, np.inf
-    )
-    ok = status == 0 and params[0] > 0 and abs(params[1]) <= half + 0.5 and abs(params[2]) <= half + 0.5
-    for k in range(6):
-        ok = ok and np.isfinite(params[k])
-    params[0] *= scale
-    params[5] *= scale
-    for k in range(6):
-        cov[0, k] *= scale
-        cov[k, 0] *= scale
-        cov[5, k] *= scale
-        cov[k, 5] *= scale
-    return params, cov, ok
-
-
-@njit(cache=True)
-def _fit_peak(image, offsets, row, col, half, max_iter):
-    """Fit around (row, col); re-centre the window (twice at most) when the fit lands off the pixel.
-
-    Returns (ok, fitted row, fitted column, params, cov).
-    """
-    size = image.shape[0]
-    params, cov, ok = _fit_window(image, offsets, row, col, half, max_iter)
-    for _ in range(2):
-        if not ok:
-            break
-        new_row = row + int(np.round(params[2]))
-        new_col = col + int(np.round(params[1]))
-        if (new_row == row and new_col == col) or not (0 <= new_row < size and 0 <= new_col < size):
-            break
-        if not np.isfinite(image[new_row, new_col]):
-            break
-        p2, c2, ok2 = _fit_window(image, offsets, new_row, new_col, half, max_iter)
-        if not ok2:
-            break
-        row, col, params, cov = new_row, new_col, p2, c2
-    return ok, row + params[2], col + params[1], params, cov
+# --------------------------------------------------------------------------- per-map peak choice
 
 
 # Verdict codes of _lag_analysis, in the order of QUALITIES' reasons.
@@ -409,7 +269,7 @@ def _lag_analysis(image, offsets, margin, min_distance, half, min_value, multi_r
             and math.hypot(rows[m] - centre, cols[m] - centre) >= min_distance
         )
     rivals = np.flatnonzero(chosen)
-    ok, fy, fx, params, cov = _fit_peak(image, offsets, r0, c0, half, 100)
+    ok, fy, fx, params, cov = fit_peak(image, offsets, r0, c0, half, 100)
     if not ok:
         return _CODE_FIT, False, rows, cols, vals, rivals, np.nan, np.nan, params, err
     err[0] = math.sqrt(max(cov[1, 1], 0.0))
@@ -434,7 +294,7 @@ def default_binning(frame_rate_hz: float, pitch_m: float, max_speed_m_s: float =
 
     Block-averaging smears the map over +-binning frames of offset, i.e.
     +-0.25 subaperture here, symmetrically (the peak does not move), and
-    keeps the averaging of white WFS noise (:mod:`prex_ctrl.estimation.covariance.maps`).
+    keeps the averaging of white WFS noise (:mod:`prex_ctrl.estimation.covariance.batch`).
     CIAO at 500 Hz: 4.
     """
     return max(1, math.floor(0.25 * pitch_m * frame_rate_hz / max_speed_m_s))
@@ -651,7 +511,7 @@ def fit_wind(
     Parameters
     ----------
     maps : array_like, shape (n_lags, 2N - 1, 2N - 1)
-        Covariance maps, centre = zero separation (:mod:`prex_ctrl.estimation.covariance.maps`).
+        Covariance maps, centre = zero separation (:mod:`prex_ctrl.estimation.covariance.batch`).
     lags_frames : sequence of int
         Temporal offset of each map, frames.
     frame_rate_hz : float
@@ -684,7 +544,7 @@ def fit_wind(
         another offset, flags "multiple strong layers".
     separation_offsets : array_like, shape (2, 2N - 1, 2N - 1), optional
         True minus grid separation (dx, dy) of each map pixel, subapertures
-        (:func:`prex_ctrl.estimation.covariance.maps.separation_offsets`): the peak is then
+        (:func:`prex_ctrl.estimation.covariance.separation_offsets`): the peak is then
         located in true separations, which removes the bias of partly lit
         subapertures.  Default: the grid.
 
@@ -698,10 +558,8 @@ def fit_wind(
     lags = check_lags(lags_frames)
     if lags.size != images.shape[0]:
         raise ValueError(f"lags_frames: expected {images.shape[0]} offsets (one per map), got {lags.size}")
-    if not (frame_rate_hz > 0 and math.isfinite(frame_rate_hz)):
-        raise ValueError(f"frame_rate_hz: expected a positive number, got {frame_rate_hz!r}")
-    if not (pitch_m > 0 and math.isfinite(pitch_m)):
-        raise ValueError(f"pitch_m: expected a positive number, got {pitch_m!r}")
+    positive_finite(frame_rate_hz, "frame_rate_hz", "Hz")
+    positive_finite(pitch_m, "pitch_m", "m")
     centre = (images.shape[1] - 1) // 2
     if separation_offsets is None:
         offsets = np.zeros((2,) + images.shape[1:])
@@ -758,7 +616,7 @@ def fit_wind(
     layers = [{"speed_m_s": speed, "direction_deg": direction, "strength": best.strength}]
     image = images[[f.lag_frames for f in fits].index(best.lag_frames)]
     for dx, dy, strength in best.secondary:
-        ok, fy, fx, _, _ = _fit_peak(image, offsets, int(dy) + centre, int(dx) + centre, fit_half_width, 100)
+        ok, fy, fx, _, _ = fit_peak(image, offsets, int(dy) + centre, int(dx) + centre, fit_half_width, 100)
         if ok:  # sub-subaperture position of the other layer too
             dy, dx = fy - centre, fx - centre
         ux, uy = dx * pitch_m / best.dt_s, dy * pitch_m / best.dt_s
@@ -797,7 +655,7 @@ def estimate_wind(
 ) -> WindEstimate:
     """Wind of the dominant layer from a block of POL slopes (Perera et al. 2021, sec. 4).
 
-    Covariance maps (:func:`prex_ctrl.estimation.covariance.maps.covariance_maps`) at
+    Covariance maps (:func:`prex_ctrl.estimation.covariance.covariance_maps`) at
     several offsets, then :func:`fit_wind`.
 
     Parameters
@@ -817,7 +675,7 @@ def estimate_wind(
         :data:`SLOW_LAYER_MAX_LAG_S`) are tried before that verdict.
     binning : int, optional
         Frames averaged per block before the maps (cost / binning, same
-        precision: :mod:`prex_ctrl.estimation.covariance.maps`); default
+        precision: :mod:`prex_ctrl.estimation.covariance.batch`); default
         :func:`default_binning` (4 for CIAO at 500 Hz), or with explicit
         offsets the largest block up to that which divides them all; 1 = the
         exact frame-by-frame estimator.
@@ -838,7 +696,7 @@ def estimate_wind(
         (dx, dy) in subapertures: the lit-part centroids of
         :func:`prex_ctrl.estimation.subapertures.illuminated_centroids`.  The
         peak is then located in true separations
-        (:func:`prex_ctrl.estimation.covariance.maps.separation_offsets`), which removes
+        (:func:`prex_ctrl.estimation.covariance.separation_offsets`), which removes
         the partial-illumination bias, so all valid subapertures can be used.
 
     Returns
@@ -848,10 +706,8 @@ def estimate_wind(
         "ok" or "multiple strong layers".  Strengths refer to the slope
         variance of the unbinned frames.
     """
-    if not (frame_rate_hz > 0 and math.isfinite(frame_rate_hz)):
-        raise ValueError(f"frame_rate_hz: expected a positive number, got {frame_rate_hz!r}")
-    if not (pitch_m > 0 and math.isfinite(pitch_m)):
-        raise ValueError(f"pitch_m: expected a positive number, got {pitch_m!r}")
+    positive_finite(frame_rate_hz, "frame_rate_hz", "Hz")
+    positive_finite(pitch_m, "pitch_m", "m")
     if binning is None:
         binning = choose_binning(frame_rate_hz, pitch_m, max_speed_m_s, lags_frames)
     default_offsets = lags_frames is None
@@ -914,8 +770,8 @@ def _refine_slow(result: WindEstimate, estimate, n_frames: int, binning: int, lo
     2 s).  The new offsets stay within a quarter of the data, so that >= 3/4
     of the frames pair, and the peak's strength is checked again as usual
     (a decorrelating layer fades below ``min_peak_fraction``); the second
-    estimate replaces the first when it is "ok", or usable with the same verdict.  Costs a second set of maps
-    (~+0.5 ms for CIAO), for slow layers only.
+    estimate replaces the first when it is "ok", or usable with the same verdict.  Costs a second set of maps,
+    for slow layers only.
     """
     speed_subaps_per_frame = math.hypot(result.vx_m_s, result.vy_m_s) / result.pitch_m / result.frame_rate_hz
     if not speed_subaps_per_frame > 0 or speed_subaps_per_frame * longest_lag >= SLOW_REFINE_BELOW_SUBAPS:

@@ -34,12 +34,10 @@ from scipy import signal
 from hil_sim.plant import HILPlant, PlantStep
 from hil_sim.recording.recorder import TelemetryRecorder
 from hil_sim.config import PlantConfig
-from prex_ctrl.config import ControllerConfig
 from prex_ctrl.design import TuningResult, tune, woofer_loop
 from prex_ctrl.estimation.pipeline import PrexPipeline
 from prex_ctrl.estimation.spectra import band_mean, coherence
 from prex_ctrl.control.modes import CONTROLLER_MODES, MODE_OPEN, MODE_PREX_WOOFER, MODE_WOOFER
-from prex_ctrl.control.two_stage import TwoStageController
 from prex_ctrl.control.woofer import BaselineToDelayLines
 from prex_ctrl.runtime.assembly import AOGeometry, make_controller, make_pipeline
 

@@ -6,7 +6,6 @@ import pytest
 from scipy.integrate import quad
 from scipy.special import sici
 
-from hil_sim.ao.deformable_mirror import Corrector
 from hil_sim.atmosphere.phase_screen import von_karman_screen
 from hil_sim.plant import HILPlant
 from hil_sim.ao.pupil import Pupil
