@@ -54,7 +54,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from prex_ctrl.estimation.covariance import batch_maps, check_lags, separation_offsets
+from prex_ctrl.estimation.covariance import batch_maps, check_lags, lag_grid, separation_offsets
 from prex_ctrl.estimation.gaussian_fit import fit_gaussian_2d
 from prex_ctrl.estimation.peaks import fit_peak, interior_mask, local_maxima
 from prex_ctrl.validation import positive_finite
@@ -334,11 +334,8 @@ def default_lags(
     ndarray of int64
         Increasing offsets in frames.
     """
-    longest = min(max_lag_s * frame_rate_hz, n_frames / 4.0)
-    shortest = min(1.5 * pitch_m / max_speed_m_s * frame_rate_hz, longest)
-    lags = np.geomspace(max(shortest, 1.0), max(longest, 1.0), n_lags)
-    lags = np.unique(np.maximum(np.round(lags / binning), 1).astype(np.int64) * binning)
-    return lags[lags < (n_frames // binning) * binning]
+    return lag_grid(frame_rate_hz, pitch_m, n_frames, spacing="geometric", n_lags=n_lags, binning=binning,
+                    max_speed_m_s=max_speed_m_s, max_lag_s=max_lag_s)
 
 
 # --------------------------------------------------------------------------- per-lag analysis

@@ -13,7 +13,7 @@ from prex_ctrl.estimation.covariance.batch import (
     covariance_maps,
     zero_lag_variance,
 )
-from prex_ctrl.estimation.covariance.geometry import check_lags, map_separations, separation_offsets
+from prex_ctrl.estimation.covariance.geometry import check_lags, lag_grid, map_separations, separation_offsets
 
 __all__ = [
     "CONSTANT_RELATIVE_VARIANCE",
@@ -21,6 +21,7 @@ __all__ = [
     "batch_maps",
     "check_lags",
     "covariance_maps",
+    "lag_grid",
     "map_separations",
     "separation_offsets",
     "zero_lag_variance",

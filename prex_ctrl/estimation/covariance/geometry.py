@@ -13,12 +13,15 @@ one mask, and the checks of the arguments every map function takes.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 import scipy.fft as sfft
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
     "check_lags",
+    "lag_grid",
     "map_separations",
     "separation_offsets",
 ]
@@ -190,3 +193,36 @@ def separation_offsets(subap_mask: ArrayLike, position_offsets: ArrayLike) -> ND
         total = np.bincount(geom.bins, weights=diff, minlength=geom.size**2).reshape(geom.size, geom.size)
         out[axis] = np.where(counts > 0, total / np.where(counts > 0, counts, 1.0), 0.0)
     return out
+
+
+def lag_grid(
+    frame_rate_hz: float,
+    pitch_m: float,
+    n_frames: int,
+    *,
+    spacing: Literal["geometric", "linear"],
+    n_lags: int,
+    binning: int,
+    max_speed_m_s: float,
+    max_lag_s: float,
+) -> NDArray[np.int64]:
+    """Temporal offsets from the fastest wind's to ``max_lag_s``, in frames.
+
+    The shortest offset moves a ``max_speed_m_s`` layer 1.5 subapertures,
+    tau_min = 1.5 pitch / v_max; the longest is ``max_lag_s``, capped at a quarter
+    of the ``n_frames`` so that >= 3/4 of the frames pair. ``n_lags`` offsets
+    are spread between them (``"geometric"``: np.geomspace, ``"linear"``:
+    np.linspace), rounded to multiples of ``binning`` (duplicates merged) and
+    kept below the last whole bin.
+
+    Returns
+    -------
+    ndarray of int64
+        Increasing offsets in frames.
+    """
+    longest = min(max_lag_s * frame_rate_hz, n_frames / 4.0)
+    shortest = min(1.5 * pitch_m / max_speed_m_s * frame_rate_hz, longest)
+    spread = np.geomspace if spacing == "geometric" else np.linspace
+    lags = spread(max(shortest, 1.0), max(longest, 1.0), n_lags)
+    lags = np.unique(np.maximum(np.round(lags / binning), 1).astype(np.int64) * binning)
+    return lags[lags < (n_frames // binning) * binning]

@@ -67,7 +67,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from prex_ctrl.estimation.covariance import batch_maps, check_lags
+from prex_ctrl.estimation.covariance import batch_maps, check_lags, lag_grid
 from prex_ctrl.estimation.layers.deblend import deblend_layers, nuisance_peaks, peak_template
 from prex_ctrl.estimation.layers.peaks import PeakPool, find_peaks
 from prex_ctrl.estimation.layers.report import CLASS_NONE, LagPeaks, LayerReport
@@ -111,11 +111,8 @@ def default_layer_lags(
     ndarray of int64
         Increasing offsets in frames.
     """
-    longest = min(max_lag_s * frame_rate_hz, n_frames / 4.0)
-    shortest = min(1.5 * pitch_m / max_speed_m_s * frame_rate_hz, longest)
-    lags = np.linspace(max(shortest, 1.0), max(longest, 1.0), n_lags)
-    lags = np.unique(np.maximum(np.round(lags / binning), 1).astype(np.int64) * binning)
-    return lags[lags < (n_frames // binning) * binning]
+    return lag_grid(frame_rate_hz, pitch_m, n_frames, spacing="linear", n_lags=n_lags, binning=binning,
+                    max_speed_m_s=max_speed_m_s, max_lag_s=max_lag_s)
 
 
 
