@@ -289,6 +289,10 @@ def open_delay_line_node(config: Config, security: LinkSecurity, context=None):
                      "and 'can' only (the 'virtual' backend needs no node)")
 
 
+#: Faults after which the controller cannot answer the frame now (``duplicate`` delivers).
+_WITHHOLDING_FAULTS = ("stall", "drop", "truncate", "corrupt", "reorder")
+
+
 class PlantNode:
     """The plant, its emulated RTC and its delay-line node, stepped on one clock.
 
@@ -302,6 +306,12 @@ class PlantNode:
         See the module docstring.
     answer_timeout_s : float
         Lock-step: longest wait for the controller's answer to one AO frame, s.
+    withheld_answer_timeout_s : float, optional
+        Lock-step: the wait instead for a frame whose messages the RTC's ``faults`` withheld
+        (stalled, dropped, damaged or held back), which the controller cannot answer now, s;
+        default ``answer_timeout_s``. A fault test sets it short (a stall still costs wall
+        time, as a real one) and keeps ``answer_timeout_s`` generous, so that a loaded machine
+        cannot make an answered frame late.
     start_timeout_s : float, optional
         Longest wait for the controller to subscribe and to reach every delay line, s;
         default ``config.links.start_timeout_s``.
@@ -315,7 +325,8 @@ class PlantNode:
     """
 
     def __init__(self, config: Config, seed: int | None = None, *, pacing: Pacing = "lockstep",
-                 answer_timeout_s: float = 2.0, start_timeout_s: float | None = None, give_up_s: float = 30.0,
+                 answer_timeout_s: float = 2.0, withheld_answer_timeout_s: float | None = None,
+                 start_timeout_s: float | None = None, give_up_s: float = 30.0,
                  rtc_options: dict | None = None,
                  node_faults: Callable[[Any, float], None] | None = None) -> None:
         if pacing not in ("lockstep", "realtime"):
@@ -323,6 +334,8 @@ class PlantNode:
         self.config = config
         self.pacing = pacing
         self.answer_timeout_s = float(answer_timeout_s)
+        self.withheld_answer_timeout_s = float(answer_timeout_s if withheld_answer_timeout_s is None
+                                               else withheld_answer_timeout_s)
         self.give_up_s = float(give_up_s)
         self.start_timeout_s = float(config.links.start_timeout_s if start_timeout_s is None
                                      else start_timeout_s)
@@ -410,13 +423,16 @@ class PlantNode:
                 ft_m.append(m.opd_m)
             heard = self.node.setpoints_received() if step.ao_frames else None
             # Timestamps are the plant's clock (simulated exposure times, ns).
+            withheld_before = self._withheld_messages()
             self.rtc.publish_step(step)
             if step.ao_frames:
                 n = arrivals.published()
                 frame_time[n] = step.time_s
                 frame_true[n] = step.true_opd_m
                 if self.pacing == "lockstep":
-                    if self._await_answer(heard):
+                    withheld = self._withheld_messages() > withheld_before
+                    if self._await_answer(heard, self.withheld_answer_timeout_s if withheld
+                                          else self.answer_timeout_s):
                         unanswered_since = None
                     else:
                         late += 1
@@ -466,13 +482,17 @@ class PlantNode:
             # poll() wakes on a message, so arrival times are not quantised to the clock tick.
             self._poll_node(t_sim, timeout_s=min(remaining, 0.0005))
 
-    def _await_answer(self, heard_before: np.ndarray) -> bool:
+    def _withheld_messages(self) -> int:
+        """How many messages the RTC's faults have kept from the controller so far."""
+        return sum(f.log[k] for f in self.rtc._all_faults() for k in _WITHHOLDING_FAULTS)
+
+    def _await_answer(self, heard_before: np.ndarray, timeout_s: float) -> bool:
         """Lock-step: poll the node until every line got one more setpoint; False on timeout.
 
         Counted, not booked: any new track command releases the frame, as the in-process
         loop applies whatever the controller commanded last.
         """
-        deadline = time.monotonic() + self.answer_timeout_s
+        deadline = time.monotonic() + timeout_s
         t_sim = self.plant.time_s
         while True:
             self._poll_node(t_sim, timeout_s=0.001)

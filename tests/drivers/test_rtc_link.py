@@ -427,16 +427,45 @@ def test_fringe_measurements_on_their_own_endpoint(link):
 # ------------------------------------------------------------------ static data
 
 
+class _CountedPoll:
+    """A REQ socket that records how long each ``poll`` may wait, ms."""
+
+    def __init__(self, socket, waits_ms: list[int]) -> None:
+        self._socket = socket
+        self._waits_ms = waits_ms
+
+    def poll(self, timeout=None, *args, **kwargs):
+        self._waits_ms.append(timeout)
+        return self._socket.poll(timeout, *args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self._socket, name)
+
+
 def test_fetch_static_without_server_fails_in_time_and_recovers(link):
     rtc, _ = link()
     late = ipc()
     client = RTCClient(rtc.endpoints[0], late, NAMES, security=PLAIN, request_timeout_s=0.1, request_retries=3)
     try:
         assert rtc.wait_for_subscribers(5.0, count=2)
-        t0 = time.monotonic()
+        # "In time" is the mechanism, not a stopwatch: exactly request_retries waits of
+        # request_timeout_s each, every one on a fresh REQ socket (a REQ that lost its reply
+        # cannot send again), so the call is bounded by 3 x 0.1 s whatever the load.
+        waits_ms: list[int] = []
+        sockets: list = []
+        make_req = client._req_socket
+
+        def counted_req():
+            req = make_req()
+            sockets.append(req)
+            return _CountedPoll(req, waits_ms)
+
+        client._req_socket = counted_req
         with pytest.raises(RTCLinkError, match=f"'B'.*{late}.*3 attempts"):
             client.fetch_static("B")
-        assert time.monotonic() - t0 < 3 * 0.1 + 0.15
+        del client._req_socket
+        assert waits_ms == [100, 100, 100]
+        assert len({id(s) for s in sockets}) == 3 and all(s.closed for s in sockets)
         for name in NAMES:  # telemetry still flows
             rtc.publish_frame(name, 0, 0, *frame_arrays(0))
         assert isinstance(client.receive(2.0), FrameSet)

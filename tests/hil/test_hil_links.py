@@ -7,6 +7,7 @@ resolution; with faults injected the loop must keep running (or reach the docume
 safe state) with the ledgers exact.
 """
 
+import multiprocessing
 import time
 
 import numpy as np
@@ -20,6 +21,10 @@ from prex_ctrl.config import load_config
 
 SECONDS = 5.0
 GAIN = 0.2
+# Lock-step fault runs: a frame the controller got is waited for generously (a loaded machine
+# slows the run, it cannot make that frame late and change the run); a frame the faults kept
+# from it costs 20 ms of wall time, so that a stall lasts long enough to be seen as one.
+FAULT_PACING = {"answer_timeout_s": 30.0, "withheld_answer_timeout_s": 0.02}
 TWO_UTS = [{"name": "U1", "x_m": -9.925, "y_m": -20.335}, {"name": "U2", "x_m": 14.887, "y_m": 30.502}]
 
 
@@ -71,7 +76,7 @@ def test_telemetry_faults_keep_the_loop_running_and_the_ledger_exact(config, in_
     faults = MessageFaults(np.random.default_rng(7), drop=0.01, duplicate=0.01, reorder=0.01, truncate=0.01,
                            corrupt=0.01, stall=(2.6, 2.9))
     over = run_over_links(config, "prex+woofer", SECONDS, woofer_gain=GAIN, crossover_hz=0.0,
-                          plant_options={"answer_timeout_s": 0.02, "rtc_options": {"faults": faults}})
+                          plant_options={**FAULT_PACING, "rtc_options": {"faults": faults}})
     links = over.counters["links"]
     injected = links["plant"]["rtc"]["injected"][0]
     rtc = links["controller"]["rtc"]
@@ -118,17 +123,24 @@ def test_a_controller_slower_to_start_than_links_start_timeout_is_a_clear_error(
     Here the controller's warm-up is made slower than that: the plant gives up naming the
     key, and the run fails saying the plant exited, instead of each side waiting on its own clock.
     """
-    from prex_ctrl.cli import realtime_loop
-
-    warm_up = realtime_loop._warm_up
+    from prex_ctrl.runtime import node
 
     def slow_warm_up(*args, **kwargs):
-        warm_up(*args, **kwargs)
-        time.sleep(6.0)
+        # Slower than the plant's timeout by construction: the warm-up lasts until the plant
+        # has given up (bounded, in case it never does: then the assertions below fail). The
+        # kernels are not compiled: the run ends before its first frame.
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline and any(
+                p.name == "prex-hil-plant" and p.is_alive() for p in multiprocessing.active_children()):
+            time.sleep(0.05)
 
-    monkeypatch.setattr(realtime_loop, "_warm_up", slow_warm_up)
+    monkeypatch.setattr(node, "_warm_up", slow_warm_up)
+    # The static-data request waits as long as the plant may take to come up (a spawned
+    # process importing numba, slower under load): the controller's first request is the one
+    # answered, so its own 2 s start-up deadline never runs out on retries.
     config = load_config(None, overrides={"simulation.duration_s": SECONDS, "array.telescopes": TWO_UTS,
-                                          "links.start_timeout_s": 2.0})
+                                          "links.start_timeout_s": 2.0, "links.request_timeout_s": 60.0,
+                                          "links.request_retries": 1})
     with pytest.raises(RuntimeError, match=r"plant process exited .*links\.start_timeout_s = 2\.0 s"):
         run_over_links(config, "prex+woofer", SECONDS, woofer_gain=GAIN, crossover_hz=0.0)
     assert "no controller within 2.0 s (links.start_timeout_s)" in capfd.readouterr().err
@@ -141,7 +153,7 @@ def six_seconds():
 
 def _stall_then(restart: bool) -> dict:
     """The RTC's stream stops 3.1-3.3 s; with ``restart`` it comes back counting from 0."""
-    return {"answer_timeout_s": 0.02,
+    return {**FAULT_PACING,
             "rtc_options": {"faults": MessageFaults(np.random.default_rng(3), stall=(3.1, 3.3)),
                             "restarts_at_s": [3.3] if restart else []}}
 

@@ -24,6 +24,7 @@ from drivers.wire.actuator import encode_command
 from drivers.wire.ao import decode_ao_frame
 from hil_sim.nodes.delay_line_node import NO_TIMESTAMP, CommandReceipts, ReceiptBatch
 from hil_sim.nodes.delay_line_node_zmq import ZmqDelayLineNode
+from hil_sim.nodes import plant_node
 from hil_sim.nodes.plant_node import PlantNode, PlantRun, SetpointArrivals
 from prex_ctrl.config import load_config
 
@@ -318,12 +319,32 @@ def test_zmq_node_stamps_accepted_commands_at_receipt_and_skips_stale_ones():
         context.term()
 
 
-def test_the_plant_waits_links_start_timeout_for_its_controller_then_names_it():
+class _SteppedClock:
+    """Stands in for the ``time`` module: ``monotonic`` advances ``step_s`` per reading."""
+
+    def __init__(self, step_s: float) -> None:
+        self.step_s = step_s
+        self.readings: list[float] = []
+
+    def monotonic(self) -> float:
+        self.readings.append(len(self.readings) * self.step_s)
+        return self.readings[-1]
+
+    def __getattr__(self, name):
+        return getattr(time, name)
+
+
+def test_the_plant_waits_links_start_timeout_for_its_controller_then_names_it(monkeypatch):
     """Nobody answers: the plant gives up after config.links.start_timeout_s, saying so."""
     config = load_config(None, overrides={**_overrides("zmq", 1.0), "links.start_timeout_s": 1.5})
     with PlantNode(config) as pn:
         assert pn.start_timeout_s == 1.5
-        t0 = time.monotonic()
+        # A fake clock for the plant's wait (0.1 s per reading): it gives up on its deadline,
+        # not earlier, whatever the machine's load; the sockets' own waits stay real.
+        clock = _SteppedClock(step_s=0.1)
+        monkeypatch.setattr(plant_node, "time", clock)
         with pytest.raises(TimeoutError, match=r"no controller within 1\.5 s \(links\.start_timeout_s\)"):
             pn.wait_for_controller()
-        assert time.monotonic() - t0 >= 1.5
+        monkeypatch.undo()
+        assert clock.readings[-1] - clock.readings[0] >= 1.5
+        assert len(clock.readings) <= 1.5 / 0.1 + 3  # and at its deadline, not later
