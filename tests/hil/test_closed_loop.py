@@ -1,4 +1,4 @@
-"""Closed-loop HIL runs (issue 4 acceptance): plant + streaming P-REx + two-stage controller, in process.
+"""Closed-loop HIL runs: plant + streaming P-REx + two-stage controller, in process, against their targets.
 
 10 s of sky per run (statistics after 3.5 s: the 2 s wind window, one fit interval and the
 0.5 s fade-in), fixed seeds (the presets' own); one 20-s faint comparison for the tuner check.

@@ -34,7 +34,7 @@ SF_REFERENCE = {0.1: 5.26, 1.0: 158.9, 8.0: 1318.0, 57.0: 1713.0}
 GTILT_RMS_REF = 3.20e-7  # m/m, theory.md "Aperture averages"
 DIFF_PISTON_RMS_REF = 2.52e-6  # m at B = 57 m, theory.md "Aperture averages"
 
-# DESIGN.md, vlti_gravity: UT station coordinates in the VLTI frame (m).
+# UT station coordinates in the VLTI frame (m), those of the vlti_gravity preset.
 UT_STATIONS = np.array([(-9.925, -20.335), (14.887, 30.502), (44.915, 66.183), (103.306, 43.999)])
 
 

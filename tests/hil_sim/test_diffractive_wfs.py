@@ -15,7 +15,7 @@ from hil_sim.ao.shack_hartmann_diffractive import DiffractiveShackHartmann, defa
 from hil_sim.ao.telescope import wavefront_sensor_from_config
 from prex_ctrl.config import load_config
 
-WAVELENGTH = 1.95e-6  # CIAO (DESIGN.md)
+WAVELENGTH = 1.95e-6  # CIAO, as in the vlti_gravity preset (wfs.wavelength_m)
 
 
 @pytest.fixture(scope="module")

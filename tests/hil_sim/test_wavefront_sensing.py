@@ -17,7 +17,7 @@ def ciao():
 
 def test_ciao_pupil_has_68_valid_subapertures(ciao):
     pupil, _ = ciao
-    assert pupil.n_valid == 68  # VLT CIAO (DESIGN.md)
+    assert pupil.n_valid == 68  # VLT CIAO: the subapertures of its 9 x 9 lenslet array that see light
     assert pupil.pitch_m == pytest.approx(8.2 / 9)
     assert not pupil.subap_mask[4, 4]  # the centre one is under the obstruction
 
