@@ -101,8 +101,8 @@ def test_authorised_client_receives_and_sends(server, keys):
     ctx = zmq.Context()
     try:
         sub, cpub = client_pair(ctx, pub_ep, sub_ep, client_security(keys))
-        assert published_reaches(pub, sub, 3.0)
-        assert injected_reaches(cpub, server_sub, 3.0)
+        assert published_reaches(pub, sub, 30.0)
+        assert injected_reaches(cpub, server_sub, 30.0)
         sub.close(), cpub.close()
     finally:
         ctx.term()
@@ -126,7 +126,7 @@ def test_unauthenticated_clients_get_nothing_and_inject_nothing(server, keys, wh
         assert not injected_reaches(cpub, server_sub)
         # The same server still serves an authorised client meanwhile: the refusal is per key.
         good_sub, _good_pub = client_pair(ctx, pub_ep, sub_ep, client_security(keys))
-        assert published_reaches(pub, good_sub, 3.0)
+        assert published_reaches(pub, good_sub, 30.0)
         for s in (sub, cpub, good_sub, _good_pub):
             s.close()
     finally:

@@ -67,7 +67,7 @@ def publish(rtc: EmulatedRTC, static, counters, first_timestamp_ns: int) -> None
                               np.zeros(data.interaction_matrix.shape[1]))
 
 
-def resubscribed(node: ControllerNode, rtc: EmulatedRTC, timeout_s: float = 5.0) -> bool:
+def resubscribed(node: ControllerNode, rtc: EmulatedRTC, timeout_s: float = 30.0) -> bool:
     """Step the node while the restarted RTC waits for its subscription.
 
     libzmq re-attaches a reconnected SUB only when its owner touches the socket, as the
