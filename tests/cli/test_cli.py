@@ -58,6 +58,39 @@ def test_bad_files_are_named_without_a_traceback(tmp_path):
     assert "Traceback" not in result.stderr
 
 
+TWO_UTS_TOML = """base = "vlti_gravity"
+
+[[array.telescopes]]
+name = "U1"
+x_m = -9.925
+y_m = -20.335
+
+[[array.telescopes]]
+name = "U2"
+x_m = 14.887
+y_m = 30.502
+"""
+
+
+def test_hil_smoke_over_the_links(tmp_path):
+    """The shortest real `prex hil`: plant processes and the controller over ipc, three modes."""
+    config = tmp_path / "two_uts.toml"
+    config.write_text(TWO_UTS_TOML)
+    result = prex("hil", "--config", str(config), "--seconds", "5", "--json")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)[str(config)]
+    assert summary["config"] == "two_uts" and summary["baselines"] == ["U1U2"]
+    modes = summary["modes"]
+    assert set(modes) == {"open", "woofer", "prex+woofer"}
+    for mode in modes.values():
+        assert all(0.0 < v < float("inf") for v in mode["rms_nm"])
+        assert all(0.0 <= v <= 1.0 for v in mode["within_quarter_wave"])
+    # Closing the loop corrects the OPD; the ordering of the two loops is the slow test's.
+    assert modes["woofer"]["rms_nm"][0] < modes["open"]["rms_nm"][0]
+    assert modes["prex+woofer"]["rms_nm"][0] < modes["open"]["rms_nm"][0]
+
+
+@pytest.mark.slow
 def test_hil_runs_the_three_modes_and_prex_beats_ft_only_when_faint():
     result = prex("hil", "--config", "fringe_tracker_faint", "--seconds", "8", "--json")
     assert result.returncode == 0, result.stderr
