@@ -1,8 +1,9 @@
 """Closed-loop HIL runs: plant + streaming P-REx + two-stage controller, in process, against their targets.
 
 10 s of sky per run (statistics after 3.5 s: the 2 s wind window, one fit interval and the
-0.5 s fade-in), fixed seeds (the presets' own); one 20-s faint comparison for the tuner check.
-About 40 s on one core.
+0.5 s fade-in), fixed seeds (the presets' own). The tuner's per-baseline check needs a 20-s
+faint comparison and runs with ``-m slow``; its array-rms check on the three-layer runs does
+not.
 """
 from __future__ import annotations
 
@@ -77,14 +78,17 @@ def faint_long():
     return compare_modes(cfg, 20.0)
 
 
-def test_tuner_predicts_the_measured_residual_within_20_percent_on_every_baseline(faint_long, three_layer):
-    # Faint FT-only and P-REx + FT (100 Hz, ~150 nm noise) and the three-layer (bright, 1 kHz)
-    # FT-only, each tuned on its own open-loop run.
+@pytest.mark.slow
+def test_tuner_predicts_the_measured_residual_within_20_percent_on_every_baseline(faint_long):
+    # Faint FT-only and P-REx + FT (100 Hz, ~150 nm noise), each tuned on its own open-loop run.
     for run in faint_long[1:]:
         predicted = np.atleast_1d(run.tuning.predicted_rms_m)
         np.testing.assert_allclose(predicted, run.rms_m, rtol=0.2, err_msg=run.mode)
-    # On the 10-s three-layer run the array's rms (6.5 s of statistics; single baselines
-    # scatter by up to 35 % there).
+
+
+def test_tuner_predicts_the_measured_array_residual_within_20_percent(three_layer):
+    # The three-layer (bright, 1 kHz) FT-only run, tuned on its own open-loop run: on 10 s the
+    # array's rms (6.5 s of statistics; single baselines scatter by up to 35 % there).
     run = three_layer[1][1]
     predicted = np.sqrt(np.mean(np.atleast_1d(run.tuning.predicted_rms_m) ** 2))
     assert predicted == pytest.approx(np.sqrt(np.mean(run.rms_m**2)), rel=0.2)
