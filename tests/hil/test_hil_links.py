@@ -49,8 +49,13 @@ def _ledger_exact(counters: dict, names=("U1", "U2")) -> None:
     assert node["received"] == node["used"] + sum(node["dropped"].values())
 
 
-@pytest.mark.parametrize("transport, actuator, busy_poll", [("ipc", "zmq", False), ("tcp", "zmq", True),
-                                                           ("ipc", "can", False)])
+# ipc + ZeroMQ actuator in the default suite; CURVE over TCP with busy polling and the CAN
+# actuator (each also checked on its own in tests/drivers) run the same comparison with -m slow.
+@pytest.mark.parametrize("transport, actuator, busy_poll", [
+    ("ipc", "zmq", False),
+    pytest.param("tcp", "zmq", True, marks=pytest.mark.slow),
+    pytest.param("ipc", "can", False, marks=pytest.mark.slow),
+])
 def test_lockstep_run_over_the_links_is_the_in_process_run(config, in_process, transport, actuator, busy_poll):
     """The controller node fits the wind in a worker process, the in-process loop inline: same run."""
     if busy_poll:
@@ -107,7 +112,10 @@ def test_telemetry_faults_keep_the_loop_running_and_the_ledger_exact(config, in_
 
 def test_an_actuator_that_stops_answering_puts_the_loop_in_the_safe_state(config):
     over = run_over_links(config, "prex+woofer", 4.0, woofer_gain=GAIN, crossover_hz=0.0,
-                          plant_options={"answer_timeout_s": 0.02, "node_faults": SilentBetween(2.0)})
+                          # Once safe the controller answers nothing: every later frame costs
+                          # the 20 ms, and the plant must not take that for a dead controller.
+                          plant_options={"answer_timeout_s": 0.02, "give_up_s": 600.0,
+                                         "node_faults": SilentBetween(2.0)})
     links = over.counters["links"]
     assert any("silent" in alarm for alarm in links["controller"]["alarms"])
     assert links["controller"]["actuator"]["state"] == "safe"
