@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shutil
 import time
+import uuid
 
 import pytest
 import zmq
@@ -151,6 +152,8 @@ def test_plain_tcp_off_loopback_is_refused_even_with_allow_plain(endpoint):
 
 @pytest.mark.parametrize("endpoint", ["tcp://127.0.0.1:*", "tcp://[::1]:*", "tcp://localhost:*", "ipc://@prex-test-sec"])
 def test_plain_local_needs_allow_plain(endpoint):
+    if endpoint.startswith("ipc://@"):  # abstract names are machine-wide: concurrent runs must not collide
+        endpoint = f"{endpoint}-{uuid.uuid4().hex}"
     ctx = zmq.Context()
     try:
         s = ctx.socket(zmq.PUB)
