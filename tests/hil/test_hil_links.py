@@ -166,8 +166,13 @@ def _stall_then(restart: bool) -> dict:
                             "restarts_at_s": [3.3] if restart else []}}
 
 
+@pytest.mark.slow
 def test_an_rtc_restart_is_followed_without_a_step_and_prex_starts_over(six_seconds):
-    """After the restart the controller's clock runs on, the tweeter hands over and fits again."""
+    """After the restart the controller's clock runs on, the tweeter hands over and fits again.
+
+    Two 6-s runs over the links; the default suite checks the same rules on the node alone
+    (tests/runtime/test_controller_node_restart.py) and the hand-over on the controller.
+    """
     runs = {restart: run_over_links(six_seconds, "prex+woofer", 6.0, woofer_gain=GAIN, crossover_hz=0.0,
                                     plant_options=_stall_then(restart)) for restart in (False, True)}
     over, same = runs[True], runs[False]
