@@ -1,9 +1,11 @@
 """Closed-loop HIL runs: plant + streaming P-REx + two-stage controller, in process, against their targets.
 
 10 s of sky per run (statistics after 3.5 s: the 2 s wind window, one fit interval and the
-0.5 s fade-in), fixed seeds (the presets' own). The tuner's per-baseline check needs a 20-s
-faint comparison and runs with ``-m slow``; its array-rms check on the three-layer runs does
-not.
+0.5 s fade-in), fixed seeds (the presets' own); one 20-s faint comparison for the tuner check.
+The default suite runs the faint comparison (P-REx against FT-only, the stroke and slew
+limits, P-REx's coherence with the true OPD); the three-layer runs and the tuner check run
+with ``-m slow``: the gate's rule is checked on the controller (tests/control) and the
+tuner's prediction against a time-domain Monte Carlo (tests/design).
 """
 from __future__ import annotations
 
@@ -51,6 +53,7 @@ def test_faint_ft_prex_halves_the_ft_only_residual_on_every_baseline(faint):
     assert LAMBDA_K_M / 4 == pytest.approx(550e-9)
 
 
+@pytest.mark.slow
 def test_three_layers_gate_keeps_tweeter_out_and_costs_nothing(three_layer):
     _, (_, woofer, prex) = three_layer
     assert prex.gate_weight.max() <= 1e-3
@@ -59,7 +62,7 @@ def test_three_layers_gate_keeps_tweeter_out_and_costs_nothing(three_layer):
     assert np.all(prex.rms_m <= 1.05 * woofer.rms_m), prex.rms_m / woofer.rms_m
 
 
-@pytest.mark.parametrize("case", ["faint", "three_layer"])
+@pytest.mark.parametrize("case", ["faint", pytest.param("three_layer", marks=pytest.mark.slow)])
 def test_setpoints_stay_within_stroke_and_slew(case, request):
     _, results = request.getfixturevalue(case)
     for r in results:
@@ -79,16 +82,14 @@ def faint_long():
 
 
 @pytest.mark.slow
-def test_tuner_predicts_the_measured_residual_within_20_percent_on_every_baseline(faint_long):
-    # Faint FT-only and P-REx + FT (100 Hz, ~150 nm noise), each tuned on its own open-loop run.
+def test_tuner_predicts_the_measured_residual_within_20_percent_on_every_baseline(faint_long, three_layer):
+    # Faint FT-only and P-REx + FT (100 Hz, ~150 nm noise) and the three-layer (bright, 1 kHz)
+    # FT-only, each tuned on its own open-loop run.
     for run in faint_long[1:]:
         predicted = np.atleast_1d(run.tuning.predicted_rms_m)
         np.testing.assert_allclose(predicted, run.rms_m, rtol=0.2, err_msg=run.mode)
-
-
-def test_tuner_predicts_the_measured_array_residual_within_20_percent(three_layer):
-    # The three-layer (bright, 1 kHz) FT-only run, tuned on its own open-loop run: on 10 s the
-    # array's rms (6.5 s of statistics; single baselines scatter by up to 35 % there).
+    # On the 10-s three-layer run the array's rms (6.5 s of statistics; single baselines
+    # scatter by up to 35 % there).
     run = three_layer[1][1]
     predicted = np.sqrt(np.mean(np.atleast_1d(run.tuning.predicted_rms_m) ** 2))
     assert predicted == pytest.approx(np.sqrt(np.mean(run.rms_m**2)), rel=0.2)
