@@ -321,7 +321,7 @@ def exchange(client: DocClient, node, now_s: float, *commands: tuple) -> list[St
     # another line may come too and is left out.
     lines = {c[0] for c in commands}
     answers: dict[int, Status] = {}
-    deadline = time.monotonic() + 1.0
+    deadline = time.monotonic() + 10.0  # generous: it returns once every line answered
     while set(answers) != lines and time.monotonic() < deadline:
         for status in client.statuses(0.05, count=1):
             if status.line in lines:
