@@ -5,7 +5,7 @@ Run::
     python benchmarks/bench_controller.py [--frames 20000]
 
 Times single calls with perf_counter_ns and prints the median and the 99th percentile, for
-4 telescopes (6 baselines), AO 500 Hz, FT 100 Hz. The issue-4 budget for the whole per-frame
+4 telescopes (6 baselines), AO 500 Hz, FT 100 Hz. The budget for the whole per-frame
 step (estimator update + tweeter + limits) is 50 us median and 200 us p99; this script
 covers the controller and the piston prediction that feeds it (the slope/covariance part of
 the estimator is timed by ``bench_estimator.py``). Timings on a shared machine vary.

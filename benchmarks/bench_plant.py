@@ -1,6 +1,6 @@
 """Plant speed: simulated seconds per wall-clock second, on one core.
 
-Cases (issue: HIL plant):
+Cases:
 
 * ``vlti_gravity``: 4 UTs, 9x9 SH at 500 Hz, 1 kHz clock; target >= 5x real time.
 * ``gravity_plus_1ut``: one UT, 40x40 SH at 1 kHz; target >= 1x real time.

@@ -10,7 +10,7 @@ with all 68 subapertures located at their lit-part centroids
 (``position_offsets``, "centroids"), with the 44 fully lit ones ("fully lit")
 and with all 68 on the grid ("all valid", biased by the partly lit ones).
 Prints per case the speed and direction error (mean +- std over seeds) and
-the runs within 2 % in speed and 1 deg in direction (the issue's bar), then
+the runs within 2 % in speed and 1 deg in direction (the accuracy bar), then
 totals.  Use ``--first-seed`` to check on seeds that no choice was tuned on.
 """
 

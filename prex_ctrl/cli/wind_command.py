@@ -58,7 +58,7 @@ def pol_slopes_of(record) -> np.ndarray:
 
 
 def wind_json(estimate: WindEstimate, file: str) -> str:
-    """The ``--json`` object (DESIGN.md contract keys first)."""
+    """The ``--json`` object (the contract keys of docs/conventions.md first)."""
     payload = {"file": file, **estimate.to_dict()}
     return json.dumps(json_safe(payload), indent=2)
 

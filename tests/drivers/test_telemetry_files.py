@@ -140,7 +140,7 @@ def test_npz_round_trip_loop_data(rng, tmp_path):
     assert_same(rec, back, ARRAY_FIELDS + ("true_piston_m", "ft_opd_m", "ft_time_s"))
     assert_same(rec, back, SCALAR_FIELDS + ("subap_pitch_m", "pixel_scale_arcsec"))
     assert back.pol_slopes is None
-    with np.load(path, allow_pickle=False) as raw:  # the keys of DESIGN.md's table
+    with np.load(path, allow_pickle=False) as raw:  # the keys of docs/conventions.md's table
         assert {"format_version", "frame_rate", "subap_pitch", "subap_mask", "residual_slopes",
                 "dm_commands", "interaction_matrix", "loop_delay_frames", "frame_counter",
                 "timestamp", "true_piston", "telescope", "ft_opd", "ft_time"} <= set(raw.files)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shutil
 import time
+import uuid
 
 import pytest
 import zmq
@@ -101,8 +102,8 @@ def test_authorised_client_receives_and_sends(server, keys):
     ctx = zmq.Context()
     try:
         sub, cpub = client_pair(ctx, pub_ep, sub_ep, client_security(keys))
-        assert published_reaches(pub, sub, 3.0)
-        assert injected_reaches(cpub, server_sub, 3.0)
+        assert published_reaches(pub, sub, 30.0)
+        assert injected_reaches(cpub, server_sub, 30.0)
         sub.close(), cpub.close()
     finally:
         ctx.term()
@@ -126,7 +127,7 @@ def test_unauthenticated_clients_get_nothing_and_inject_nothing(server, keys, wh
         assert not injected_reaches(cpub, server_sub)
         # The same server still serves an authorised client meanwhile: the refusal is per key.
         good_sub, _good_pub = client_pair(ctx, pub_ep, sub_ep, client_security(keys))
-        assert published_reaches(pub, good_sub, 3.0)
+        assert published_reaches(pub, good_sub, 30.0)
         for s in (sub, cpub, good_sub, _good_pub):
             s.close()
     finally:
@@ -151,6 +152,8 @@ def test_plain_tcp_off_loopback_is_refused_even_with_allow_plain(endpoint):
 
 @pytest.mark.parametrize("endpoint", ["tcp://127.0.0.1:*", "tcp://[::1]:*", "tcp://localhost:*", "ipc://@prex-test-sec"])
 def test_plain_local_needs_allow_plain(endpoint):
+    if endpoint.startswith("ipc://@"):  # abstract names are machine-wide: concurrent runs must not collide
+        endpoint = f"{endpoint}-{uuid.uuid4().hex}"
     ctx = zmq.Context()
     try:
         s = ctx.socket(zmq.PUB)

@@ -51,8 +51,8 @@ from prex_ctrl.estimation.wind_fit import (
 #: Figure 3 of the paper: (speed m/s, direction deg, Cn2 fraction).
 THREE_LAYERS = [(5.0, 0.0, 0.4), (10.0, 45.0, 0.3), (15.0, 180.0, 0.3)]
 GROUND_LAYER = [(10.0, 45.0, 1.0)]
-SPEED_TOL = 0.10  # relative, from the issue
-DIRECTION_TOL_DEG = 5.0  # from the issue
+SPEED_TOL = 0.10  # relative: the accuracy bar of the layer detection
+DIRECTION_TOL_DEG = 5.0  # the accuracy bar of the layer detection
 FAINT = {"wfs.photons_per_subaperture": 8.0}  # the paper's 8 photons per 2 ms frame
 
 

@@ -1,4 +1,4 @@
-"""P-REx's estimator against the HIL plant's ground truth (issue: estimator core).
+"""P-REx's estimator against the HIL plant's ground truth.
 
 The POL slopes of the noiseless plant equal its open-loop slopes to round-off
 (tests/test_plant.py), so the many-seed cases take the open-loop slopes straight

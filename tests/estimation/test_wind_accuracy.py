@@ -1,4 +1,4 @@
-"""Per-run accuracy of the wind estimate from 2 s of plant telemetry (issue 3).
+"""Per-run accuracy of the wind estimate from 2 s of plant telemetry.
 
 The bar: 5-25 m/s in all directions recovered from 2 s within 2 % in speed and
 1 deg in direction.  The estimator uses all 68 CIAO subapertures, each at the

@@ -1,8 +1,11 @@
-"""Closed-loop HIL runs (issue 4 acceptance): plant + streaming P-REx + two-stage controller, in process.
+"""Closed-loop HIL runs: plant + streaming P-REx + two-stage controller, in process, against their targets.
 
 10 s of sky per run (statistics after 3.5 s: the 2 s wind window, one fit interval and the
 0.5 s fade-in), fixed seeds (the presets' own); one 20-s faint comparison for the tuner check.
-About 40 s on one core.
+The default suite runs the faint comparison (P-REx against FT-only, the stroke and slew
+limits, P-REx's coherence with the true OPD); the three-layer runs and the tuner check run
+with ``-m slow``: the gate's rule is checked on the controller (tests/control) and the
+tuner's prediction against a time-domain Monte Carlo (tests/design).
 """
 from __future__ import annotations
 
@@ -50,6 +53,7 @@ def test_faint_ft_prex_halves_the_ft_only_residual_on_every_baseline(faint):
     assert LAMBDA_K_M / 4 == pytest.approx(550e-9)
 
 
+@pytest.mark.slow
 def test_three_layers_gate_keeps_tweeter_out_and_costs_nothing(three_layer):
     _, (_, woofer, prex) = three_layer
     assert prex.gate_weight.max() <= 1e-3
@@ -58,7 +62,7 @@ def test_three_layers_gate_keeps_tweeter_out_and_costs_nothing(three_layer):
     assert np.all(prex.rms_m <= 1.05 * woofer.rms_m), prex.rms_m / woofer.rms_m
 
 
-@pytest.mark.parametrize("case", ["faint", "three_layer"])
+@pytest.mark.parametrize("case", ["faint", pytest.param("three_layer", marks=pytest.mark.slow)])
 def test_setpoints_stay_within_stroke_and_slew(case, request):
     _, results = request.getfixturevalue(case)
     for r in results:
@@ -77,6 +81,7 @@ def faint_long():
     return compare_modes(cfg, 20.0)
 
 
+@pytest.mark.slow
 def test_tuner_predicts_the_measured_residual_within_20_percent_on_every_baseline(faint_long, three_layer):
     # Faint FT-only and P-REx + FT (100 Hz, ~150 nm noise) and the three-layer (bright, 1 kHz)
     # FT-only, each tuned on its own open-loop run.

@@ -7,6 +7,7 @@ resolution; with faults injected the loop must keep running (or reach the docume
 safe state) with the ledgers exact.
 """
 
+import multiprocessing
 import time
 
 import numpy as np
@@ -20,6 +21,10 @@ from hil_sim.config import load_plant_config
 
 SECONDS = 5.0
 GAIN = 0.2
+# Lock-step fault runs: a frame the controller got is waited for generously (a loaded machine
+# slows the run, it cannot make that frame late and change the run); a frame the faults kept
+# from it costs 20 ms of wall time, so that a stall lasts long enough to be seen as one.
+FAULT_PACING = {"answer_timeout_s": 30.0, "withheld_answer_timeout_s": 0.02}
 TWO_UTS = [{"name": "U1", "x_m": -9.925, "y_m": -20.335}, {"name": "U2", "x_m": 14.887, "y_m": 30.502}]
 
 
@@ -44,8 +49,13 @@ def _ledger_exact(counters: dict, names=("U1", "U2")) -> None:
     assert node["received"] == node["used"] + sum(node["dropped"].values())
 
 
-@pytest.mark.parametrize("transport, actuator, busy_poll", [("ipc", "zmq", False), ("tcp", "zmq", True),
-                                                           ("ipc", "can", False)])
+# ipc + ZeroMQ actuator in the default suite; CURVE over TCP with busy polling and the CAN
+# actuator (each also checked on its own in tests/drivers) run the same comparison with -m slow.
+@pytest.mark.parametrize("transport, actuator, busy_poll", [
+    ("ipc", "zmq", False),
+    pytest.param("tcp", "zmq", True, marks=pytest.mark.slow),
+    pytest.param("ipc", "can", False, marks=pytest.mark.slow),
+])
 def test_lockstep_run_over_the_links_is_the_in_process_run(config, in_process, transport, actuator, busy_poll):
     """The controller node fits the wind in a worker process, the in-process loop inline: same run."""
     if busy_poll:
@@ -71,7 +81,7 @@ def test_telemetry_faults_keep_the_loop_running_and_the_ledger_exact(config, in_
     faults = MessageFaults(np.random.default_rng(7), drop=0.01, duplicate=0.01, reorder=0.01, truncate=0.01,
                            corrupt=0.01, stall=(2.6, 2.9))
     over = run_over_links(config, "prex+woofer", SECONDS, woofer_gain=GAIN, crossover_hz=0.0,
-                          plant_options={"answer_timeout_s": 0.02, "rtc_options": {"faults": faults}})
+                          plant_options={**FAULT_PACING, "rtc_options": {"faults": faults}})
     links = over.counters["links"]
     injected = links["plant"]["rtc"]["injected"][0]
     rtc = links["controller"]["rtc"]
@@ -102,7 +112,10 @@ def test_telemetry_faults_keep_the_loop_running_and_the_ledger_exact(config, in_
 
 def test_an_actuator_that_stops_answering_puts_the_loop_in_the_safe_state(config):
     over = run_over_links(config, "prex+woofer", 4.0, woofer_gain=GAIN, crossover_hz=0.0,
-                          plant_options={"answer_timeout_s": 0.02, "node_faults": SilentBetween(2.0)})
+                          # Once safe the controller answers nothing: every later frame costs
+                          # the 20 ms, and the plant must not take that for a dead controller.
+                          plant_options={"answer_timeout_s": 0.02, "give_up_s": 600.0,
+                                         "node_faults": SilentBetween(2.0)})
     links = over.counters["links"]
     assert any("silent" in alarm for alarm in links["controller"]["alarms"])
     assert links["controller"]["actuator"]["state"] == "safe"
@@ -118,17 +131,24 @@ def test_a_controller_slower_to_start_than_links_start_timeout_is_a_clear_error(
     Here the controller's warm-up is made slower than that: the plant gives up naming the
     key, and the run fails saying the plant exited, instead of each side waiting on its own clock.
     """
-    from prex_ctrl.runtime import node as runtime_node
-
-    warm_up = runtime_node._warm_up
+    from prex_ctrl.runtime import node
 
     def slow_warm_up(*args, **kwargs):
-        warm_up(*args, **kwargs)
-        time.sleep(6.0)
+        # Slower than the plant's timeout by construction: the warm-up lasts until the plant
+        # has given up (bounded, in case it never does: then the assertions below fail). The
+        # kernels are not compiled: the run ends before its first frame.
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline and any(
+                p.name == "prex-hil-plant" and p.is_alive() for p in multiprocessing.active_children()):
+            time.sleep(0.05)
 
-    monkeypatch.setattr(runtime_node, "_warm_up", slow_warm_up)
+    monkeypatch.setattr(node, "_warm_up", slow_warm_up)
+    # The static-data request waits as long as the plant may take to come up (a spawned
+    # process importing numba, slower under load): the controller's first request is the one
+    # answered, so its own 2 s start-up deadline never runs out on retries.
     config = load_plant_config(None, overrides={"simulation.duration_s": SECONDS, "array.telescopes": TWO_UTS,
-                                          "links.start_timeout_s": 2.0})
+                                          "links.start_timeout_s": 2.0, "links.request_timeout_s": 60.0,
+                                          "links.request_retries": 1})
     with pytest.raises(RuntimeError, match=r"plant process exited .*links\.start_timeout_s = 2\.0 s"):
         run_over_links(config, "prex+woofer", SECONDS, woofer_gain=GAIN, crossover_hz=0.0)
     assert "no controller within 2.0 s (links.start_timeout_s)" in capfd.readouterr().err
@@ -141,13 +161,18 @@ def six_seconds():
 
 def _stall_then(restart: bool) -> dict:
     """The RTC's stream stops 3.1-3.3 s; with ``restart`` it comes back counting from 0."""
-    return {"answer_timeout_s": 0.02,
+    return {**FAULT_PACING,
             "rtc_options": {"faults": MessageFaults(np.random.default_rng(3), stall=(3.1, 3.3)),
                             "restarts_at_s": [3.3] if restart else []}}
 
 
+@pytest.mark.slow
 def test_an_rtc_restart_is_followed_without_a_step_and_prex_starts_over(six_seconds):
-    """After the restart the controller's clock runs on, the tweeter hands over and fits again."""
+    """After the restart the controller's clock runs on, the tweeter hands over and fits again.
+
+    Two 6-s runs over the links; the default suite checks the same rules on the node alone
+    (tests/runtime/test_controller_node_restart.py) and the hand-over on the controller.
+    """
     runs = {restart: run_over_links(six_seconds, "prex+woofer", 6.0, woofer_gain=GAIN, crossover_hz=0.0,
                                     plant_options=_stall_then(restart)) for restart in (False, True)}
     over, same = runs[True], runs[False]

@@ -14,7 +14,7 @@ from hil_sim.ao.shack_hartmann_diffractive import DiffractiveShackHartmann, defa
 from hil_sim.ao.telescope import wavefront_sensor_from_config
 from hil_sim.config import load_plant_config
 
-WAVELENGTH = 1.95e-6  # CIAO (docs/conventions.md)
+WAVELENGTH = 1.95e-6  # CIAO, as in the vlti_gravity preset (wfs.wavelength_m)
 
 
 @pytest.fixture(scope="module")

@@ -53,7 +53,7 @@ def test_ao_loop_is_stable_and_cuts_the_slopes_3x_near_its_fitting_limit(default
     assert np.isfinite(commands).all() and np.abs(commands).max() < 1e-4
     assert residual[-250:].std() < 1.2 * residual[100:350].std()  # no growth: stable
     assert ratio >= 0.8 * fitting_limit, (ratio, fitting_limit)
-    assert ratio >= 3.0, ratio  # the bar for the default case
+    assert ratio >= 3.0, ratio  # the plant's speed bar for the default case
 
 
 def test_ao_loop_with_a_fried_dm_cuts_the_slopes_by_3x():
