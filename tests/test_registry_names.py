@@ -1,10 +1,12 @@
 """Names the configuration accepts are those of the registries that implement them."""
 
+import typing
+
 import pytest
 
 from drivers.actuators import BACKEND_NAMES, BACKENDS
 from prex_ctrl import config
-from prex_ctrl.control.modes import CONTROLLER_MODES
+from prex_ctrl.control.modes import CONTROLLER_MODES, ControllerMode
 from prex_ctrl.estimation.wind_fit_runner import FIT_RUNNERS
 
 
@@ -19,3 +21,7 @@ def test_config_checks_modes_and_runners_against_their_registries():
         assert config.load_config(overrides={"controller.wind_fit_runner": runner}).controller.wind_fit_runner == runner
     with pytest.raises(config.ConfigError, match="wind_fit_runner"):
         config.load_config(overrides={"controller.wind_fit_runner": "threads"})
+
+
+def test_the_mode_annotation_names_the_registered_modes():
+    assert typing.get_args(ControllerMode) == CONTROLLER_MODES

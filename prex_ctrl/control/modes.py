@@ -9,7 +9,9 @@ These strings are the values of ``controller.mode`` in the configuration and of
 """
 from __future__ import annotations
 
-__all__ = ["MODE_OPEN", "MODE_WOOFER", "MODE_PREX_WOOFER", "CONTROLLER_MODES"]
+from typing import Literal
+
+__all__ = ["MODE_OPEN", "MODE_WOOFER", "MODE_PREX_WOOFER", "CONTROLLER_MODES", "ControllerMode"]
 
 MODE_OPEN = "open"
 MODE_WOOFER = "woofer"
@@ -17,3 +19,6 @@ MODE_PREX_WOOFER = "prex+woofer"
 
 #: Every mode of :class:`prex_ctrl.control.two_stage.TwoStageController`, in the order documented to users.
 CONTROLLER_MODES: tuple[str, ...] = (MODE_OPEN, MODE_WOOFER, MODE_PREX_WOOFER)
+
+#: The type of a mode name, for annotations.
+ControllerMode = Literal["open", "woofer", "prex+woofer"]

@@ -31,7 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from prex_ctrl.validation import positive_finite
 from prex_ctrl.control.limits import CommandLimiter
-from prex_ctrl.control.modes import CONTROLLER_MODES, MODE_OPEN, MODE_PREX_WOOFER, MODE_WOOFER
+from prex_ctrl.control.modes import CONTROLLER_MODES, ControllerMode, MODE_OPEN, MODE_PREX_WOOFER, MODE_WOOFER
 from prex_ctrl.control.tweeter import Tweeter
 from prex_ctrl.control.gate import TweeterGate
 from prex_ctrl.estimation.wind_fit import WindEstimate
@@ -110,7 +110,7 @@ class TwoStageController:
         stale_after_s: float = 3.0,
         reference: int | None = 0,
         centre_m: float | ArrayLike = 0.0,
-        mode: Literal["open", "woofer", "prex+woofer"] = MODE_PREX_WOOFER,
+        mode: ControllerMode = MODE_PREX_WOOFER,
         gate_options: dict | None = None,
         woofer_gain_alone: float | None = None,
     ) -> None:
@@ -228,7 +228,7 @@ class TwoStageController:
         """Back to rest at the centre of the stroke (:meth:`start` with no position)."""
         self.start(None)
 
-    def set_mode(self, mode: Literal["open", "woofer", "prex+woofer"]) -> None:
+    def set_mode(self, mode: ControllerMode) -> None:
         """Switch mode without a step in the setpoints.
 
         - ``"open"``: hold the last setpoints; FT measurements and pistons are ignored.

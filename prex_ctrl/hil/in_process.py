@@ -37,7 +37,7 @@ from hil_sim.config import PlantConfig
 from prex_ctrl.design import TuningResult, tune, woofer_loop
 from prex_ctrl.estimation.pipeline import PrexPipeline
 from prex_ctrl.estimation.spectra import band_mean, coherence
-from prex_ctrl.control.modes import CONTROLLER_MODES, MODE_OPEN, MODE_PREX_WOOFER, MODE_WOOFER
+from prex_ctrl.control.modes import CONTROLLER_MODES, ControllerMode, MODE_OPEN, MODE_PREX_WOOFER, MODE_WOOFER
 from prex_ctrl.control.woofer import BaselineToDelayLines
 from prex_ctrl.runtime.assembly import AOGeometry, make_controller, make_pipeline
 
@@ -276,7 +276,7 @@ def residual_statistics(tick_time_s: np.ndarray, residual_opd_m: np.ndarray, set
 
 def run_closed_loop(
     config: PlantConfig,
-    mode: Literal["open", "woofer", "prex+woofer"],
+    mode: ControllerMode,
     seconds: float | None = None,
     woofer_gain: float | None = None,
     crossover_hz: float | None = None,

@@ -23,7 +23,7 @@ from typing import Literal
 
 import numpy as np
 
-from prex_ctrl.control.modes import CONTROLLER_MODES, MODE_OPEN, MODE_PREX_WOOFER
+from prex_ctrl.control.modes import CONTROLLER_MODES, ControllerMode, MODE_OPEN, MODE_PREX_WOOFER
 from prex_ctrl.hil.in_process import (
     ClosedLoopResult,
     _settle_default,
@@ -92,7 +92,7 @@ def private_links(config: PlantConfig, directory: Path, transport: Transport = "
 
 def run_over_links(
     config: PlantConfig,
-    mode: Literal["open", "woofer", "prex+woofer"],
+    mode: ControllerMode,
     seconds: float | None = None,
     woofer_gain: float | None = None,
     crossover_hz: float | None = None,
