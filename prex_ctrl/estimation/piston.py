@@ -21,7 +21,7 @@ This is eq. 2 of Perera et al. (2021, MNRAS, "P-REx II") up to its sign: the pap
 ``+[tip vx + tilt vy] dt``, which is the same relation with the opposite convention for the
 direction of ``v`` (or of the slopes). Inside prex-ctrl ``v`` is the velocity the pattern
 moves with, in WFS axes, and eq. (1) holds; the frozen-flow test in
-``tests/test_piston_prediction.py`` checks it against an exactly advected wavefront.
+``tests/estimation/test_piston_prediction.py`` checks it against an exactly advected wavefront.
 
 The relation assumes tip/tilt dominate, a single dominant (ground) layer and frozen flow on
 time scales of seconds (paper, sec. 2). The tip/tilt used must be the mean gradient over the

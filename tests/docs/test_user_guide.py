@@ -20,7 +20,7 @@ The guide marks what is checked with HTML comments, invisible when rendered:
 
 Examples run in document order in one temporary folder (later ones use what earlier ones
 wrote), with the installed package (``python -m prex_ctrl.cli`` for ``prex``).
-``python tests/test_user_guide.py`` prints the configuration table to paste after a
+``python tests/docs/test_user_guide.py`` prints the configuration table to paste after a
 change of the schema (with the guide's current meanings kept).
 """
 
@@ -191,7 +191,7 @@ def test_config_reference_matches_the_schema():
     assert not missing and not extra, (f"config keys missing from the guide: {missing}; in the guide "
                                        f"but not in prex_ctrl.config: {extra}")
     wrong = [(d, r) for d, r in zip(documented, expected) if d != r]
-    assert not wrong, ("rows that differ (guide, schema); regenerate with `python tests/test_user_guide.py`:\n"
+    assert not wrong, ("rows that differ (guide, schema); regenerate with `python tests/docs/test_user_guide.py`:\n"
                        + "\n".join(f"  {d}\n  {r}" for d, r in wrong))
     blank = [row[0] for row in rows[1:] if not row[-1]]
     assert not blank, f"config keys without a meaning in the guide: {blank}"

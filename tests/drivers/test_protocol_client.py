@@ -8,7 +8,7 @@ of the wire that the document does not follow fails here. It imports none of
 `EmulatedRTC` on a `HILPlant`, a `ZmqDelayLineNode`, a `CanDelayLineNode` on a virtual
 bus) and compares what the client decoded with what they published or applied.
 
-`tests/test_wire_protocol.py` tests the decoders message by message; this file is the
+`tests/drivers/test_wire_protocol.py` tests the decoders message by message; this file is the
 whole conversation: static data by REQ, the AO and FT stream, the actuator handshake of
 section 8, track/hold/safe and the fault reset of section 3, the CAN checksum.
 """

@@ -11,7 +11,7 @@ same profile over four pupils; 2 s of one UT are not enough, see
 ``test_two_seconds_of_one_ut_cannot_resolve_figure_3``), and 2 s of one UT
 for the single layer (the paper's figure 1 case).  Open-loop slopes come
 straight from the plant's WFS operator - the POL slopes of the noiseless
-plant equal them exactly (tests/test_plant.py) - and the closed-loop POL
+plant equal them exactly (tests/hil_sim/test_plant.py) - and the closed-loop POL
 path (``pol_slopes_batch`` on the AO telemetry) is run for the noisy cases.
 """
 

@@ -1,7 +1,7 @@
 """P-REx's estimator against the HIL plant's ground truth.
 
 The POL slopes of the noiseless plant equal its open-loop slopes to round-off
-(tests/test_plant.py), so the many-seed cases take the open-loop slopes straight
+(tests/hil_sim/test_plant.py), so the many-seed cases take the open-loop slopes straight
 from the plant's WFS and atmosphere; the figure-1 and photon-noise cases go
 through the real telemetry path (residual slopes + commands -> POL).
 """
