@@ -32,7 +32,7 @@ from prex_ctrl.validation import positive_finite
 __all__ = ["CommandLimiter"]
 
 
-@njit(nogil=True, cache=False)
+@njit(nogil=True, cache=True)
 def _limit(requested, previous, lo, hi, step, out, stroke_hits, slew_hits):  # pragma: no cover - compiled
     # Validate first: a rejected request must leave the state untouched.
     # Returns the number of lines clipped, or -(i + 1) for a non-finite request on line i.

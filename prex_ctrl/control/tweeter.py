@@ -42,7 +42,7 @@ from prex_ctrl.validation import integer_at_least, non_negative_finite, positive
 __all__ = ["Tweeter"]
 
 
-@njit(nogil=True)
+@njit(nogil=True, cache=True)
 def _tweeter_step(p, w, a, first, ref, p_prev, hp, cmd, out):  # pragma: no cover - compiled
     # Validate first: a rejected frame must leave the state untouched.
     n = p.shape[0]

@@ -108,7 +108,7 @@ def piston_increments(
     return -(tt[:, 0] * winds[0] + tt[:, 1] * winds[1]) * dt
 
 
-@njit(nogil=True)
+@njit(nogil=True, cache=True)
 def _predictor_step(tt, wind, dt, a, piston, increment):  # pragma: no cover - compiled
     # Validate everything before touching the state, so a bad frame leaves it unchanged.
     n = piston.shape[0]
