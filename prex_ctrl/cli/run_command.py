@@ -51,6 +51,8 @@ def run(args: argparse.Namespace) -> int:
     from prex_ctrl.runtime.status import json_safe
 
     overrides = {} if args.mode is None else {"controller.mode": args.mode}
+    # The node reads the controller's sections only; the whole file is checked all the same, so
+    # that a misspelt section anywhere is an error here too, not a silent default.
     config = load_plant_config(args.config, overrides=overrides)
     if args.seconds is not None and not args.seconds > 0:
         raise ValueError(f"--seconds {args.seconds}: must be positive")
