@@ -17,6 +17,7 @@ from scipy import signal
 
 from hil_sim.clocked_model import ClockedModel
 from hil_sim.random_streams import child_rng
+from hil_sim.validation import positive_finite
 
 __all__ = ["DelayLine"]
 
@@ -36,13 +37,6 @@ def _whole_ticks(value_s: float, dt_s: float, name: str) -> int:
             f"= {ticks:.6g} ticks"
         )
     return int(n)
-
-
-def _positive(value: float, name: str, unit: str) -> float:
-    value = float(value)
-    if not (math.isfinite(value) and value > 0.0):
-        raise ValueError(f"{name} must be finite and > 0 {unit}, got {value!r}")
-    return value
 
 
 def _natural_frequency_rad_s(bandwidth_hz: float, damping: float) -> float:
@@ -161,7 +155,7 @@ class DelayLine(ClockedModel):
         readback_noise_m: float = 0.0,
         rng: np.random.Generator | int | None = None,
     ) -> None:
-        self._dt = _positive(dt_s, "dt_s", "s")
+        self._dt = positive_finite(dt_s, "dt_s", "s")
         nyquist_hz = 0.5 / self._dt
         for name, bw in (("piezo_bandwidth_hz", piezo_bandwidth_hz),
                          ("carriage_bandwidth_hz", carriage_bandwidth_hz)):
@@ -178,9 +172,9 @@ class DelayLine(ClockedModel):
                 f"piezo_bandwidth_hz ({piezo_bandwidth_hz!r}): the piezo is the fast stage"
             )
         self._latency_ticks = _whole_ticks(float(latency_s), self._dt, "latency_s")
-        self._piezo_stroke = _positive(piezo_stroke_m, "piezo_stroke_m", "m")
-        self._carriage_stroke = _positive(carriage_stroke_m, "carriage_stroke_m", "m")
-        self._slew = _positive(slew_rate_m_s, "slew_rate_m_s", "m/s")
+        self._piezo_stroke = positive_finite(piezo_stroke_m, "piezo_stroke_m", "m")
+        self._carriage_stroke = positive_finite(carriage_stroke_m, "carriage_stroke_m", "m")
+        self._slew = positive_finite(slew_rate_m_s, "slew_rate_m_s", "m/s")
         noise = float(readback_noise_m)
         if not (math.isfinite(noise) and noise >= 0.0):
             raise ValueError(f"readback_noise_m must be finite and >= 0 m, got {readback_noise_m!r}")

@@ -25,6 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from drivers.wire.actuator_states import Command, ControllerState, DelayLineFault
 from drivers.wire.ledger import MessageLedger
+from hil_sim.validation import positive_finite
 
 __all__ = ["NO_TIMESTAMP", "CommandReceipts", "DelayLineNode", "DelayLineNodeGroup", "NodeStatus", "ReceiptBatch"]
 
@@ -75,13 +76,6 @@ class NodeStatus:
         if not math.isfinite(self.position_m):
             raise ValueError(f"position {self.position_m} m is not finite")
         return round(self.position_m * 1e9)
-
-
-def _positive(value: float, name: str, unit: str) -> float:
-    number = float(value)
-    if not (math.isfinite(number) and number > 0.0):
-        raise ValueError(f"{name} must be finite and > 0 {unit}, got {value!r}")
-    return number
 
 
 class DelayLineNode:
@@ -140,13 +134,13 @@ class DelayLineNode:
         sequence_modulus: int = 256,
     ) -> None:
         self.line = int(line)
-        self.stroke_m = _positive(stroke_m, "stroke_m", "m")
+        self.stroke_m = positive_finite(stroke_m, "stroke_m", "m")
         self.centre_m = float(centre_m)
         if not math.isfinite(self.centre_m):
             raise ValueError(f"centre_m must be finite, got {centre_m!r}")
-        self.max_step_m = None if max_step_m is None else _positive(max_step_m, "max_step_m", "m")
-        self.watchdog_s = _positive(watchdog_s, "watchdog_s", "s")
-        self.status_period_s = _positive(status_period_s, "status_period_s", "s")
+        self.max_step_m = None if max_step_m is None else positive_finite(max_step_m, "max_step_m", "m")
+        self.watchdog_s = positive_finite(watchdog_s, "watchdog_s", "s")
+        self.status_period_s = positive_finite(status_period_s, "status_period_s", "s")
         if int(sequence_modulus) < 2:
             raise ValueError(f"sequence_modulus must be >= 2, got {sequence_modulus!r}")
         self.sequence_modulus = int(sequence_modulus)
