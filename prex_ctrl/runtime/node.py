@@ -333,10 +333,15 @@ class ControllerNode:
     # ------------------------------------------------------------------ status
 
     def verdict(self) -> str:
-        """``ok``, ``frozen`` or ``safe`` (with the reason), as in the status message."""
+        """``waiting``, ``ok``, ``frozen`` or ``safe`` (with the reason), as in the status message.
+
+        ``ok`` only once frame sets are acted on: before the first one nothing is controlled.
+        """
         if self.actuator.state == "safe":
             reason = self.actuator.alarms[-1] if self.actuator.alarms else "fault"
             return f"safe: {reason}"
+        if not self._started:
+            return "waiting: no frame set yet"
         if self.frozen:
             return "frozen: telemetry stalled"
         return "ok"

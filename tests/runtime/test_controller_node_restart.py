@@ -89,6 +89,16 @@ def act_on(node: ControllerNode, n_sets: int) -> None:
     raise AssertionError(f"only {acted} of {n_sets} frame sets arrived")
 
 
+def test_the_verdict_is_ok_only_once_frame_sets_are_acted_on(setup, static):
+    config, node, first, rtc = setup
+    for _ in range(5):
+        node.step(timeout_s=0.01)
+    assert node.verdict().startswith("waiting") and node.status()["verdict"].startswith("waiting")
+    publish(first, static, range(0, 10), 10**15)
+    act_on(node, 10)
+    assert node.verdict() == "ok"
+
+
 def test_after_a_restart_the_clock_runs_on_by_the_exposure_times(setup, static):
     config, node, first, rtc = setup
     publish(first, static, range(500, 600), 10**15)
