@@ -22,6 +22,7 @@ from prex_ctrl.config.loader import (
     build,
     load_schema,
     non_negative,
+    own_sections,
     positive,
     preset_names,
     read_layers,
@@ -47,7 +48,7 @@ __all__ = [
     "AOLoopConfig", "ActuatorLimitsConfig", "ArrayConfig", "CanBusConfig", "Config", "ConfigError",
     "ControllerConfig", "FringeTrackerConfig", "LinksConfig", "SecurityConfig", "StationConfig",
     "TelescopeConfig", "bounded", "build", "config_from_mapping", "load_config", "load_schema",
-    "non_negative", "positive", "preset_names", "read_layers",
+    "non_negative", "own_sections", "positive", "preset_names", "read_layers",
 ]
 
 
@@ -76,6 +77,4 @@ def load_config(source: str | Path | None = None,
 
 def config_from_mapping(table: Mapping[str, Any]) -> Config:
     """Validate the controller's sections given as nested mappings (others are left out)."""
-    names = {"telescope", "ao", "array", "fringe_tracker", "actuator_limits", "links",
-             "controller", "name"}
-    return build(Config, {k: v for k, v in table.items() if k in names}, "")
+    return build(Config, own_sections(Config, table), "")

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 __all__ = ["ConfigError", "DEFAULT_PRESET", "bounded", "positive", "non_negative", "build",
-           "read_layers", "load_schema", "preset_names"]
+           "read_layers", "load_schema", "own_sections", "preset_names"]
 
 DEFAULT_PRESET = "vlti_gravity"
 _PRESET_PACKAGE = "prex_ctrl.presets"
@@ -236,6 +236,13 @@ def read_layers(source: str | Path | None = None,
     return table, str(source)
 
 
+def own_sections(schema: type, table: Mapping[str, Any]) -> dict[str, Any]:
+    """The entries of ``table`` that the dataclass ``schema`` declares (the others are another
+    schema's, e.g. the plant's when only the controller's sections are read)."""
+    names = {f.name for f in dataclasses.fields(schema)}
+    return {key: value for key, value in table.items() if key in names}
+
+
 def load_schema(schema: type[Schema], source: str | Path | None = None,
                 overrides: Mapping[str, Any] | None = None, *,
                 other_sections: bool = False) -> Schema:
@@ -258,8 +265,7 @@ def load_schema(schema: type[Schema], source: str | Path | None = None,
     """
     table, label = read_layers(source, overrides)
     if other_sections:
-        names = {f.name for f in dataclasses.fields(schema)}
-        table = {key: value for key, value in table.items() if key in names}
+        table = own_sections(schema, table)
     try:
         return build(schema, table, "")
     except ConfigError as exc:
