@@ -32,7 +32,6 @@ The two agree to round-off (the tests check it).
 
 from __future__ import annotations
 
-import math
 from typing import Literal
 
 import numpy as np
@@ -42,15 +41,12 @@ from numpy.typing import ArrayLike, NDArray
 from prex_ctrl.validation import integer_at_least
 
 __all__ = [
-    "ARCSEC_RAD",
     "INITIAL_POLICIES",
     "PolSlopeReconstructor",
     "pol_slopes_batch",
     "tip_tilt",
 ]
 
-#: One arcsecond in radians.
-ARCSEC_RAD = math.pi / (180.0 * 3600.0)
 #: What stands in for V[n - k] while n < k.
 INITIAL_POLICIES = ("first", "zeros", "nan")
 

@@ -23,7 +23,6 @@ For every setting (e.g. ``"bright"``, ``"faint"``) the closed-loop runs of
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Mapping, Sequence
 from os import PathLike
 from pathlib import Path
@@ -36,6 +35,7 @@ from matplotlib.figure import Figure
 from prex_ctrl.control.modes import MODE_OPEN, MODE_PREX_WOOFER, MODE_WOOFER
 from prex_ctrl.reporting import replay_plots as rp
 from prex_ctrl.reporting.loop_plots import plot_bode, plot_rejection
+from prex_ctrl.runtime.status import json_safe
 
 if TYPE_CHECKING:  # the report only reads these
     from hil_sim.recording.recorder import TelemetryRecorder
@@ -45,21 +45,6 @@ if TYPE_CHECKING:  # the report only reads these
 __all__ = ["write_hil_report", "setting_summary"]
 
 _MODE_COLOURS = {MODE_OPEN: "0.2", MODE_WOOFER: "C1", MODE_PREX_WOOFER: "C2"}
-
-
-def _json_ready(value: Any) -> Any:
-    """Numpy scalars and arrays to Python, NaN and inf to None (JSON has neither)."""
-    if isinstance(value, dict):
-        return {str(k): _json_ready(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_ready(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _json_ready(value.tolist())
-    if isinstance(value, np.generic):
-        return _json_ready(value.item())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _shown_baselines(n: int) -> list[int]:
@@ -192,7 +177,7 @@ def setting_summary(results: Sequence[ClosedLoopResult], telescopes: Sequence[st
         out["modes"][r.mode] = entry
     out["prex"] = prex_in_run(open_r).to_dict()
     out["wind_fits"] = _wind_fits(open_r.wind_fits, telescopes)
-    return _json_ready(out)
+    return json_safe(out)
 
 
 def _telescope_names(results: Sequence[ClosedLoopResult], config: PlantConfig | None) -> list[str]:
@@ -295,5 +280,5 @@ def write_hil_report(
         index[setting] = {"folder": setting, "baselines": summary["baselines"],
                           "rms_nm": {m: e["rms_nm"] for m, e in summary["modes"].items()},
                           "prex_residual_std_nm": summary["prex"]["residual_std_nm"]}
-    (root / "summary.json").write_text(json.dumps(_json_ready(index), indent=2))
+    (root / "summary.json").write_text(json.dumps(json_safe(index), indent=2))
     return root

@@ -58,13 +58,14 @@ class ControllerLog:
 
 
 def json_safe(value: Any) -> Any:
-    """NaN and inf become null (JSON has no such numbers); numpy scalars and arrays become Python."""
+    """NaN and inf become null (JSON has no such numbers); numpy scalars and arrays become Python;
+    mapping keys become strings (as JSON's)."""
     if isinstance(value, float) and not math.isfinite(value):
         return None
     if isinstance(value, np.ndarray):
         return json_safe(value.tolist())
     if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
+        return {str(k): json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [json_safe(v) for v in value]
     if isinstance(value, np.generic):
