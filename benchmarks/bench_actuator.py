@@ -1,6 +1,7 @@
 """Actuator link speed: median wall time of one ``ActuatorBackend.send`` for 4 lines.
 
-Backends: the in-memory twin; CAN on a python-can virtual bus (node on the same bus);
+Backends: the in-memory twin; CAN on a python-can virtual bus and on the host-local zmq_ipc
+bus (node on the same bus);
 ZeroMQ over ipc and over tcp loopback (node bound in the same process). The node is
 polled between sends, outside the timed region, so queues stay short; one heartbeat
 every 25 sends (50 ms at a 2 ms period) is included in the timing.
@@ -33,6 +34,10 @@ def _links(tmp: str):
     channel = f"bench-{uuid.uuid4().hex}"
     node = CanDelayLineNode(LINES, interface="virtual", channel=channel, stroke_m=1e-3)
     yield "can (virtual bus)", open_actuator("can", lines=LINES, interface="virtual", channel=channel, **LIMITS), node
+    # The host-local bus between processes; both members here, so the timing is the medium's.
+    node = CanDelayLineNode(LINES, interface="zmq_ipc", channel=f"{tmp}/can", stroke_m=1e-3)
+    yield "can (zmq_ipc bus)", open_actuator("can", lines=LINES, interface="zmq_ipc", channel=f"{tmp}/can",
+                                             **LIMITS), node
     for name, eps in (("zmq ipc", (f"ipc://{tmp}/c", f"ipc://{tmp}/s")),
                       ("zmq tcp loopback", ("tcp://127.0.0.1:*", "tcp://127.0.0.1:*"))):
         node = ZmqDelayLineNode(LINES, *eps, stroke_m=1e-3)

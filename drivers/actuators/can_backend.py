@@ -32,9 +32,9 @@ class CanActuator(ActuatorBackend):
     lines : sequence of int
         Delay-line indices (0-7); line ``l`` uses ids 0x200 + l, 0x280 + l, 0x700 + l.
     interface : str, default "virtual"
-        python-can interface name (``"socketcan"``, ``"virtual"``, ``"udp_multicast"``, ...).
+        python-can interface name (``"socketcan"``, ``"virtual"``, ``"zmq_ipc"``, ...).
     channel : str, default "prex"
-        python-can channel (``"can0"``, a virtual bus name, a multicast group, ...).
+        python-can channel (``"can0"``, a virtual bus name, a ``zmq_ipc`` bus name or directory, ...).
     bitrate : int, optional
         Bus bitrate, bit/s, for interfaces that set it.
     dbc_path : str or path-like, optional

@@ -229,10 +229,13 @@ class CanBusConfig:
     Attributes
     ----------
     interface : str
-        python-can interface: ``"virtual"`` (in-process twin), ``"udp_multicast"`` (between
-        processes on one host), ``"socketcan"`` (hardware).
+        python-can interface: ``"virtual"`` (in-process twin), ``"zmq_ipc"`` (between the
+        processes of this host, never beyond it), ``"socketcan"`` (hardware), or
+        ``"udp_multicast"`` (between hosts: its frames go out on the network, so only where
+        a user names it).
     channel : str
-        Channel of that interface (e.g. ``"can0"``, a multicast group address).
+        Channel of that interface (e.g. ``"can0"``, a ``zmq_ipc`` bus name or directory, a
+        multicast group address).
     bitrate : int
         Bus bit rate, bit/s (used by hardware interfaces).
     port : int or None

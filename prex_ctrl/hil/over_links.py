@@ -36,18 +36,12 @@ from hil_sim.config import PlantConfig
 from prex_ctrl.design import woofer_loop
 
 Transport = Literal["ipc", "tcp"]
-#: python-can interface and channel that reach another process on this host (no root needed).
-CROSS_PROCESS_CAN = ("udp_multicast", "239.74.163.2")
+#: python-can interface that reaches another process on this host and nothing beyond it.
+CROSS_PROCESS_CAN_INTERFACE = "zmq_ipc"
 
 
 def _free_tcp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 
@@ -80,9 +74,10 @@ def private_links(config: PlantConfig, directory: Path, transport: Transport = "
         raise ValueError(f"transport must be 'ipc' or 'tcp', got {transport!r}")
     can = config.links.can
     if actuator == "can" and can.interface == "virtual":
-        # python-can's virtual bus does not leave its process.
-        can = dataclasses.replace(can, interface=CROSS_PROCESS_CAN[0], channel=CROSS_PROCESS_CAN[1],
-                                  port=_free_udp_port())
+        # python-can's virtual bus does not leave its process; a bus of the run's own, in its
+        # private folder, does not leave the host.
+        can = dataclasses.replace(can, interface=CROSS_PROCESS_CAN_INTERFACE,
+                                  channel=str(directory / "can"), port=None)
     links = dataclasses.replace(
         config.links, telemetry_endpoint=ep["telemetry"], static_endpoint=ep["static"],
         status_endpoint=ep["status"], actuator_command_endpoint=ep["dl-command"],

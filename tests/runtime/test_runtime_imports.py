@@ -22,7 +22,7 @@ FORBIDDEN = ("hil_sim", "matplotlib", "prex_ctrl.cli", "prex_ctrl.hil")
 def loaded_modules(statement: str) -> list[str]:
     """``sys.modules`` of a fresh interpreter (this worktree first on the path) after ``statement``."""
     code = f"import json, sys\n{statement}\nprint(json.dumps(sorted(sys.modules)))"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
                          timeout=300, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
