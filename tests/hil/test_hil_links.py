@@ -57,14 +57,21 @@ def _ledger_exact(counters: dict, names=("U1", "U2")) -> None:
     pytest.param("ipc", "can", False, marks=pytest.mark.slow),
 ])
 def test_lockstep_run_over_the_links_is_the_in_process_run(config, in_process, transport, actuator, busy_poll):
-    """The controller node fits the wind in a worker process, the in-process loop inline: same run."""
-    if busy_poll:
-        config = load_plant_config(None, overrides={"simulation.duration_s": SECONDS, "array.telescopes": TWO_UTS,
-                                              "links.busy_poll": True})
+    """The controller node fits the wind in a worker process, the in-process loop inline: same run.
+
+    Lock-stepped, the plant's frames come as fast as the machine computes them: on a loaded
+    machine a gap of more than the default 0.1 s stall timeout is the machine's load, not a
+    stalled stream, and the lines' holds would make the run differ from the in-process one
+    (seen at load 12-15 on 2 cores, over the ZeroMQ and the CAN actuators alike). This run
+    injects no stall, so the timeout is set beyond any such gap and no freeze may happen.
+    """
+    config = load_plant_config(None, overrides={"simulation.duration_s": SECONDS, "array.telescopes": TWO_UTS,
+                                                "links.stall_timeout_s": 30.0, "links.busy_poll": busy_poll})
     over = run_over_links(config, "prex+woofer", SECONDS, woofer_gain=GAIN, crossover_hz=0.0,
                           transport=transport, actuator=actuator)
     fits = over.counters["links"]["controller"]["wind fits"]
     assert fits["runner"] == "process" and fits["fits"] == 3 and fits["fallbacks"] == 0, fits
+    assert over.counters["links"]["controller"]["freezes"] == 0
     frames = int(SECONDS * config.ao.frame_rate_hz)
     rtc = over.counters["links"]["controller"]["rtc"]
     assert rtc["frame sets"]["completed"] == frames and over.counters["links"]["late_frames"] == 0
