@@ -12,15 +12,25 @@ telescope, and keeps the ledgers exact: for each telescope
 
 - a frame is accepted if its counter is above the last accepted counter of its telescope;
   equal -> ``duplicate``, lower -> ``stale`` (reordered);
-- except a restart of the RTC: a lower counter with a later timestamp than the last
-  accepted frame (a reordered frame is older), or one at least ``restart_frames`` below
-  it, begins a new stream. The frame is accepted, the telescope's ``restarts`` counted,
-  and the pending sets holding its frames of the old stream are dropped
-  (``incomplete set``); the next completed set carries ``restarted=True``;
+- except a restart of the RTC, which needs a consistent new stream: a lower counter with a
+  later timestamp than the last accepted frame (a reordered frame is older), or one at
+  least ``restart_frames`` below it, is a restart *candidate*; ``restart_confirm_frames``
+  consecutive candidates (counter +1 each, timestamps not decreasing, no frame of the old
+  stream between them) begin the new stream. The candidates before the last are dropped as
+  ``stale`` (one replayed or stray frame never resets the controller); the last is
+  accepted, the telescope's ``restarts`` counted, and the pending sets holding its frames
+  of the old stream are dropped (``incomplete set``); the next completed set carries
+  ``restarted=True``;
 - a set completes when every telescope has its counter; then every pending set with a
   lower counter can never complete and its frames are dropped as ``incomplete set``;
 - at most ``max_pending_sets`` sets wait; the oldest is dropped (``incomplete set``)
   beyond that, so a dead telescope cannot grow memory.
+
+Every frame that decodes is then checked against its telescope's static data
+(`drivers.wire.frame_check.StaticFrameCheck`, set by `fetch_static`): another grid, another
+number of commands, numbers outside the mask, infinite or out-of-range values are dropped
+under their own reason before any stream rule, so nothing reaches the pipeline that it
+cannot use. NaN in a valid subaperture is "no measurement" and passes.
 
 A frame counts as ``used`` once accepted; it stays used when its set is delivered and moves
 to dropped if its set is abandoned. Frames waiting in a pending set are in ``used``.
@@ -54,6 +64,7 @@ from drivers.wire.ao import (
     encode_static_request,
 )
 from drivers.slope_units import slope_unit_factor
+from drivers.wire.frame_check import DEFAULT_MAX_SLOPE_RAD, StaticFrameCheck
 from drivers.wire.ledger import MessageLedger
 from drivers.zmq_security import LinkSecurity, secure_client
 
@@ -136,9 +147,15 @@ class RTCClient:
         A counter this far or further below the last accepted one of its telescope is an
         RTC restart whatever its timestamp: ZeroMQ never reorders that far (1 s at 1 kHz),
         and an RTC whose clock is not UTC (an emulator on simulated time) still restarts.
+    restart_confirm_frames : int, default 5
+        Consecutive frames of a new stream that make an RTC restart (module docstring).
     pixel_scale_arcsec : float, optional
         WFS detector pixel scale, arcsec per pixel: needed only if the RTC's static data
         declares slopes in pixels (`fetch_static` raises `RTCLinkError` without it).
+    max_slope_rad : float, default `DEFAULT_MAX_SLOPE_RAD`
+        Largest accepted ``|slope|`` in a valid subaperture, m/m; beyond: ``out of range``.
+    max_command : float, optional
+        Largest accepted ``|DM command|``; None: any finite value.
 
     Attributes
     ----------
@@ -175,7 +192,10 @@ class RTCClient:
         max_pending_sets: int = 64,
         receive_queue_messages: int = 20_000,
         restart_frames: int = 1000,
+        restart_confirm_frames: int = 5,
         pixel_scale_arcsec: float | None = None,
+        max_slope_rad: float = DEFAULT_MAX_SLOPE_RAD,
+        max_command: float | None = None,
     ) -> None:
         names = list(telescopes)
         if not names:
@@ -199,6 +219,15 @@ class RTCClient:
         if isinstance(restart_frames, bool) or int(restart_frames) < 2:
             raise ValueError(f"restart_frames must be >= 2 frames, got {restart_frames!r}")
         self.restart_frames = int(restart_frames)
+        if isinstance(restart_confirm_frames, bool) or int(restart_confirm_frames) < 1:
+            raise ValueError(f"restart_confirm_frames must be >= 1 frame, got {restart_confirm_frames!r}")
+        self.restart_confirm_frames = int(restart_confirm_frames)
+        if not max_slope_rad > 0:
+            raise ValueError(f"max_slope_rad must be > 0 m/m, got {max_slope_rad!r}")
+        if max_command is not None and not max_command > 0:
+            raise ValueError(f"max_command must be > 0, got {max_command!r}")
+        self.max_slope_rad = float(max_slope_rad)
+        self.max_command = None if max_command is None else float(max_command)
         self.pixel_scale_arcsec = pixel_scale_arcsec
         self.telescopes = tuple(names)
         #: Baselines of the FT messages: the pairs (i < j) of the telescopes.
@@ -224,6 +253,10 @@ class RTCClient:
         self._last: dict[str, int | None] = {name: None for name in names}
         self._last_ns: dict[str, int] = {name: 0 for name in names}
         self.restarts: dict[str, int] = {name: 0 for name in names}
+        # Restart candidates per telescope: (counter, timestamp_ns, how many in a row).
+        self._candidate: dict[str, tuple[int, int, int] | None] = {name: None for name in names}
+        # Each telescope's frame check, from its static data (None until fetched).
+        self._checks: dict[str, StaticFrameCheck | None] = {name: None for name in names}
         self._restarted = False  # a restart not yet reported by a completed set
         # FT exposures are counted like AO frames: a duplicate applied twice would double a
         # woofer step, a reordered one would apply an old error.
@@ -369,6 +402,7 @@ class RTCClient:
                     raise RTCLinkError(
                         f"static data of {telescope!r} from {self.static_endpoint}: slope units: {exc}"
                     ) from exc
+                self._checks[telescope] = StaticFrameCheck.from_static(static, self.max_slope_rad, self.max_command)
                 return static
             self._drop_req()
         raise RTCLinkError(
@@ -456,6 +490,12 @@ class RTCClient:
             factor = self._slope_factor[name]
             if factor != 1.0:  # m/m on the wire (rad) needs no copy
                 frame = replace(frame, residual_slopes=frame.residual_slopes * factor)
+            check = self._checks[name]
+            if check is not None:
+                reason = check.reason(frame.residual_slopes, frame.commands)
+                if reason is not None:
+                    self.ledgers[name].reject(reason)
+                    return None
             return self._assemble(name, frame)
         if topic == FT_TOPIC:
             return self._fringe(parts)
@@ -495,9 +535,14 @@ class RTCClient:
             if n == last or (frame.timestamp_ns <= self._last_ns[name] and n > last - self.restart_frames):
                 self.ledgers[name].reject("duplicate" if n == last else "stale")
                 return None
+            if not self._confirms_restart(name, frame):
+                self.ledgers[name].reject("stale")
+                return None
             self._restart(name)
-        elif last is not None and n > last + 1:
-            self.gaps[name] += n - last - 1
+        else:
+            self._candidate[name] = None  # the old stream goes on: a candidate stream was stray
+            if last is not None and n > last + 1:
+                self.gaps[name] += n - last - 1
         self._last[name] = n
         self._last_ns[name] = frame.timestamp_ns
         all_pending = self._pending
@@ -523,6 +568,20 @@ class RTCClient:
             if latest_ns is None or f.timestamp_ns > latest_ns:
                 latest_ns = f.timestamp_ns
         return FrameSet(n, frames, latest_ns, restarted)
+
+    def _confirms_restart(self, name: str, frame: AOWireFrame) -> bool:
+        """Count a restart candidate; True once ``restart_confirm_frames`` came in a row."""
+        previous = self._candidate[name]
+        if (previous is not None and frame.counter == previous[0] + 1
+                and frame.timestamp_ns >= previous[1]):
+            run = previous[2] + 1
+        else:
+            run = 1
+        if run >= self.restart_confirm_frames:
+            self._candidate[name] = None
+            return True
+        self._candidate[name] = (frame.counter, frame.timestamp_ns, run)
+        return False
 
     def _restart(self, name: str) -> None:
         """``name``'s stream began again: its old frames can complete no set any more."""

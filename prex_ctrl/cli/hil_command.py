@@ -73,6 +73,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.seconds < 5.0:
         raise ValueError(f"--seconds {args.seconds}: at least 5 s (the wind needs 2 s, the fade-in 0.5 s)")
+    if args.seed is not None and args.seed < 0:  # before any process starts: the plant would fail on it
+        raise ValueError(f"--seed {args.seed}: must be >= 0 (as simulation.seed)")
     settings = {args.config: args.config} if args.config else SETTINGS
     summary = {}
     report: dict[str, list] = {}

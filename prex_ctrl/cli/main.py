@@ -11,6 +11,7 @@ from prex_ctrl.cli import hil_command, wind_command
 from prex_ctrl.cli import run_command
 from prex_ctrl.cli import layers_command, replay_command, tune_command
 from prex_ctrl.cli import survey_command
+from prex_ctrl.cli import emulate_command, interrupts
 
 DESCRIPTION = """\
 prex-ctrl: P-REx fringe stabilisation for long-baseline interferometers.
@@ -30,6 +31,8 @@ examples:
   prex replay run_U1.npz run_U2.npz --report figs   P-REx offline vs the FT and the truth
   prex tune --config fringe_tracker_faint --report tuning   woofer gain and P-REx crossover
   prex survey nights/ --csv survey.csv   wind, layers, usable? for every file and ESO folder
+  prex emulate rtc --config site.toml    the emulated telescope (AO telemetry, static data, FT) alone
+  prex emulate delay-lines --config site.toml   the emulated delay-line node alone
 """
 
 
@@ -48,18 +51,22 @@ def build_parser() -> argparse.ArgumentParser:
     replay_command.register(commands)
     tune_command.register(commands)
     survey_command.register(commands)
+    emulate_command.register(commands)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run ``prex``; returns the process exit code (0 ok, 2 bad input)."""
+    """Run ``prex``; returns the process exit code (0 ok, 2 bad input, 130/143 interrupted by SIGINT/SIGTERM)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 2
     try:
-        return int(args.run(args) or 0)
+        with interrupts.interrupts_raise():
+            return int(args.run(args) or 0)
+    except (interrupts.Interrupted, KeyboardInterrupt) as exc:  # Ctrl-C, kill: one line, 130 or 143
+        return interrupts.report(args.command, exc)
     except (ValueError, OSError) as exc:  # bad files and configs: say which, no traceback
         print(f"prex {args.command}: error: {exc}", file=sys.stderr)
         return 2

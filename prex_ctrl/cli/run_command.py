@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import time
 
@@ -57,33 +56,38 @@ def run(args: argparse.Namespace) -> int:
     if args.seconds is not None and not args.seconds > 0:
         raise ValueError(f"--seconds {args.seconds}: must be positive")
     ctl = config.controller
-    stop = {"now": False}
+    from prex_ctrl.cli.interrupts import Interrupted
 
-    def interrupt(signum, frame):  # noqa: ARG001 - signal handler signature
-        stop["now"] = True
-
-    previous = signal.signal(signal.SIGINT, interrupt)
-    signal.signal(signal.SIGTERM, interrupt)
-    try:
-        with ControllerNode(config, ctl.mode, ctl.woofer_gain, ctl.crossover_hz, record=False) as node:
-            print(f"prex run: {config.name}, mode {ctl.mode}, telemetry {config.links.telemetry_endpoint}, "
-                  f"actuator {config.links.actuator}", file=sys.stderr)
+    # SIGINT and SIGTERM raise Interrupted (prex_ctrl.cli.interrupts): leaving the `with`
+    # leaves the lines holding, stops the wind-fit worker and closes the links.
+    with ControllerNode(config, ctl.mode, ctl.woofer_gain, ctl.crossover_hz, record=False,
+                        actuator_watchdog=True) as node:
+        print(f"prex run: {config.name}, mode {ctl.mode}, telemetry {config.links.telemetry_endpoint}, "
+              f"actuator {config.links.actuator}", file=sys.stderr)
+        try:
             node.wait_ready(timeout_s=config.links.request_timeout_s * config.links.request_retries + 5.0)
             start = time.monotonic()
             next_line = start + 1.0
-            while not stop["now"]:
-                node.run(duration_s=0.2)
+            while True:
+                left = None if args.seconds is None else args.seconds - (time.monotonic() - start)
+                if left is not None and left <= 0:
+                    break
+                node.run(duration_s=0.2 if left is None else min(0.2, left))
                 now = time.monotonic()
                 if now >= next_line:
                     print(_summary(json_safe(node.status())), file=sys.stderr, flush=True)
                     next_line = now + 1.0
-                if args.seconds is not None and now - start >= args.seconds:
-                    break
-            final = json_safe(node.status())
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    if args.json:
-        print(json.dumps(final, indent=2))
-    else:
-        print(_summary(final))
+        except Interrupted:
+            _print_final(json_safe(node.status()), args.json)
+            raise
+        final = json_safe(node.status())
+    _print_final(final, args.json)
     return 0
+
+
+def _print_final(final: dict, as_json: bool) -> None:
+    """The last status: one JSON object, or the summary line."""
+    if as_json:
+        print(json.dumps(final, indent=2), flush=True)
+    else:
+        print(_summary(final), flush=True)

@@ -300,6 +300,12 @@ class LinksConfig:
         WFS detector pixel scale of the RTC's slopes, arcsec per pixel: the RTC client
         converts slopes in pixels to m/m with it (the static data carries no pixel scale);
         needed only when the RTC declares ``slope_units = "pixel"``.
+    max_slope_rad : float
+        Largest ``|slope|`` of a valid subaperture the controller accepts, m/m; a frame with
+        a larger one is dropped as ``out of range`` (default: 10 x a 2 arcsec field of view).
+    max_dm_command : float or None
+        Largest ``|DM command|`` accepted (units of the interaction matrix's columns); None:
+        any finite value.
     """
 
     telemetry_endpoint: str = "ipc:///tmp/prex-rtc-telemetry"
@@ -321,6 +327,8 @@ class LinksConfig:
     busy_poll: bool = False
     start_timeout_s: float = bounded(1.0, 3600.0, default=120.0)
     rtc_pixel_scale_arcsec: float | None = positive(default=None)
+    max_slope_rad: float = positive(default=1e-4)
+    max_dm_command: float | None = positive(default=None)
 
     def check(self, path: str) -> None:
         if self.actuator not in ACTUATOR_BACKENDS:

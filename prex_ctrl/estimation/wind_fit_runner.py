@@ -37,6 +37,7 @@ loop never stops for want of a worker.
 from __future__ import annotations
 
 import multiprocessing
+import multiprocessing.connection
 import os
 import signal
 import time
@@ -198,6 +199,10 @@ class InlineFitRunner:
         """Forget fits not collected yet (a reset)."""
         self._results.clear()
 
+    def check_worker(self) -> bool:
+        """Always True: the fits run in the caller's thread."""
+        return True
+
     def close(self) -> None:
         """Nothing to release."""
         self._results.clear()
@@ -358,7 +363,11 @@ class ProcessFitRunner:
         while True:
             remaining = deadline - time.perf_counter()
             try:
-                ready = remaining > 0 and self._conn.poll(remaining)
+                # The sentinel too: a worker that dies mid-fit is noticed at once, not at the timeout.
+                ready = remaining > 0 and self._conn in multiprocessing.connection.wait(
+                    [self._conn, self._process.sentinel], remaining)
+                if not ready and remaining > 0 and not self._process.is_alive():
+                    raise EOFError(f"worker exited (exit code {self._process.exitcode})")
                 message = self._conn.recv() if ready else None
             except (EOFError, OSError) as exc:
                 self._lose_worker(f"pipe closed: {exc}")
@@ -382,6 +391,17 @@ class ProcessFitRunner:
         self._results.clear()
         self._pending.clear()
 
+    def check_worker(self) -> bool:
+        """Whether the worker is still taking fits; notices its death at once (its process sentinel).
+
+        Cheap (one non-blocking ``wait`` on the sentinel): the controller calls it at its
+        status rate, so a killed worker is reported before the next fit is due.
+        """
+        if self._alive and multiprocessing.connection.wait([self._process.sentinel], timeout=0):
+            self._process.join(timeout=0.1)
+            self._lose_worker(f"worker exited (exit code {self._process.exitcode})")
+        return self._alive
+
     def _inline(self, end_frame: int, wait_s: float, reason: str) -> FitResult:
         self.fallbacks += 1
         self.fallback_reasons.append(reason)
@@ -395,6 +415,7 @@ class ProcessFitRunner:
         self.fallback_reasons.append(reason)
         if self._process.is_alive():
             self._process.kill()  # SIGKILL: also ends a stopped (SIGSTOP) worker
+        self._process.join(timeout=1.0)  # reap it: no zombie for the rest of the run
 
     def close(self) -> None:
         """Stop the worker and release the shared memory."""

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import multiprocessing
+import os
 import socket
 import tempfile
 import time
@@ -149,15 +150,15 @@ def run_over_links(
     controller_options = dict(controller_options or {})
     fade = float(controller_options.get("fade_time_s", 0.5))
 
-    from hil_sim.nodes.plant_node import PlantRun, plant_process_main
+    from hil_sim.nodes.plant_node import PlantRun
 
     start_timeout_s = float(config.links.start_timeout_s if start_timeout_s is None else start_timeout_s)
     with tempfile.TemporaryDirectory(prefix="prex-hil-") as tmp:
         run_config = private_links(config, Path(tmp), transport, actuator)
         result_path = str(Path(tmp) / "plant.npz")
         ctx = multiprocessing.get_context("spawn")
-        plant = ctx.Process(target=plant_process_main, name="prex-hil-plant",
-                            args=(run_config, seconds, result_path, seed, record_dir,
+        plant = ctx.Process(target=_plant_child, name="prex-hil-plant",
+                            args=(os.getpid(), run_config, seconds, result_path, seed, record_dir,
                                   {"pacing": pacing, "start_timeout_s": start_timeout_s,
                                    **(plant_options or {})}), daemon=True)
         plant.start()
@@ -181,6 +182,9 @@ def run_over_links(
             node.run(until_counter=n_frames - 1, should_stop=stop, idle_timeout_s=30.0)
             plant.join(timeout=60.0)
             node.drain()  # what the plant sent after the last frame (FT, faults held back)
+        except BaseException:  # an interrupt or a failure here: the plant goes at once, not after 60 s
+            _stop_child(plant)
+            raise
         finally:
             if node is not None:
                 node.close()
@@ -220,6 +224,49 @@ def run_over_links(
         wind_fits=node.pipeline.fit_history, fit_durations_s=node.pipeline.fit_durations_s,
         step_durations_s=np.array(node.log.step_s), wall_s=wall, tuning=tuning,
     )
+
+
+def _plant_child(parent_pid: int, *args) -> None:
+    """The plant process: dies with its parent, leaves Ctrl-C to it, then runs the plant.
+
+    ``PR_SET_PDEATHSIG`` (Linux) sends it SIGKILL when the parent dies however it dies (a
+    kill -9 included), so a plant never outlives its controller; the parent-pid check
+    closes the race of a parent that died before the call. A terminal's Ctrl-C reaches the
+    whole process group: the parent decides and stops the plant (no second traceback).
+    """
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _die_with_parent(parent_pid)
+    from hil_sim.nodes.plant_node import plant_process_main
+
+    plant_process_main(*args)
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Ask the kernel for SIGKILL when the parent dies; exit now if it already has."""
+    import ctypes
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        pr_set_pdeathsig = 1
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass  # no prctl: the controller's clean-up still stops the plant
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+
+def _stop_child(process: multiprocessing.Process) -> None:
+    """Terminate a child process, then kill it if it does not end within 1 s."""
+    if process.is_alive():
+        process.terminate()
+        process.join(timeout=1.0)
+    if process.is_alive():
+        process.kill()
+        process.join(timeout=1.0)
 
 
 def _connect(config: PlantConfig, mode: str, woofer_gain: float, crossover_hz: float, pipeline_options,

@@ -15,6 +15,13 @@ Policy, per event:
 - telemetry stalled longer than ``links.stall_timeout_s`` -> the tweeter is frozen (no
   frames, no increments) and the actuator holds its position; the first new frame set
   resumes tracking;
+- the wind-fit worker dead or not answering (checked on its process sentinel at every
+  status period, not at the next fit) -> an alarm, the fits run inline, the status says
+  ``degraded``;
+- with ``actuator_watchdog`` (``prex run``): no status from a line for
+  ``links.actuator_status_timeout_s`` of wall time while no frames are acted on (the
+  backend's own watchdog runs on the frame clock, which stops with the telemetry) -> the
+  safe state;
 - an actuator alarm (send failures beyond the retries, bus-off, a silent or faulty line, a
   setpoint outside the backend's envelope: the controller's limiter and the link disagree)
   -> the backend is in its safe state; the loop keeps receiving and reporting, commands
@@ -104,11 +111,15 @@ class ControllerNode:
         Keep the per-frame :class:`ControllerLog` and every wind update (HIL runs); off for the
         production loop, whose memory must stay flat over a night: it keeps the last
         :data:`FIT_HISTORY_UNRECORDED` wind updates.
+    actuator_watchdog : bool
+        Watch the delay lines' statuses on the wall clock while no frames are acted on (see
+        the module docstring); off for lock-stepped HIL runs, whose plant answers on its
+        simulated clock.
     """
 
     def __init__(self, config: Config, mode: str, woofer_gain: float, crossover_hz: float, *,
                  pipeline_options: dict | None = None, controller_options: dict | None = None,
-                 context=None, record: bool = True) -> None:
+                 context=None, record: bool = True, actuator_watchdog: bool = False) -> None:
         import zmq
 
         from drivers.actuators import open_actuator
@@ -125,7 +136,8 @@ class ControllerNode:
             links.telemetry_endpoint, links.static_endpoint, self.names, security=self.security,
             context=self.context, stall_timeout_s=links.stall_timeout_s,
             request_timeout_s=links.request_timeout_s, request_retries=links.request_retries,
-            fringe_endpoint=links.fringe_endpoint, pixel_scale_arcsec=links.rtc_pixel_scale_arcsec)
+            fringe_endpoint=links.fringe_endpoint, pixel_scale_arcsec=links.rtc_pixel_scale_arcsec,
+            max_slope_rad=links.max_slope_rad, max_command=links.max_dm_command)
         self.pipeline = None
         self.actuator = None
         self.publisher = None
@@ -141,6 +153,10 @@ class ControllerNode:
         self.static = static  # what the pipeline was built for: an RTC restart must serve the same
         options = {"fit_history_limit": None if record else FIT_HISTORY_UNRECORDED, **(pipeline_options or {})}
         runner = options.pop("fit_runner", config.controller.wind_fit_runner)
+        if runner == "process" and "fit_runner_options" not in options:
+            # The frame path never waits for a late worker longer than a stall: beyond it the
+            # worker is given up (alarm, inline fits), and the status and holds go out on time.
+            options["fit_runner_options"] = {"timeout_s": links.stall_timeout_s}
         with make_pipeline(config, geometry, fit_runner="inline", **options) as throwaway:  # compile now, not mid-loop
             _warm_up(throwaway, geometry.subap_mask, geometry.n_commands)
         self.pipeline = make_pipeline(config, geometry, fit_runner=runner, **options)
@@ -172,6 +188,12 @@ class ControllerNode:
         self._last_setpoints = np.zeros(len(self.names))
         self._last_pistons = np.zeros(len(self.names))
         self._started = False
+        #: The node's own alarms (the actuator's are ``actuator.alarms``), oldest first.
+        self.alarms: list[str] = []
+        self._worker_lost = False
+        self._actuator_watchdog = bool(actuator_watchdog)
+        self._status_wall = {line: time.monotonic() for line in self.actuator.lines}
+        self._status_seen: dict[int, object] = {}
 
     # ------------------------------------------------------------------ start-up
 
@@ -192,6 +214,7 @@ class ControllerNode:
             while time.monotonic() < resend:
                 self.actuator.poll_status(timeout_s=0.01)
                 if self.actuator.in_sync():  # every line echoed the last command: both ways are up
+                    self._status_wall = dict.fromkeys(self.actuator.lines, time.monotonic())
                     return
         raise TimeoutError(f"delay lines {self.actuator.lines} did not answer within {timeout_s} s "
                            f"(links.actuator = {self.config.links.actuator!r})")
@@ -216,10 +239,35 @@ class ControllerNode:
             self.frozen = True
             self.freezes += 1
             self.actuator.hold("telemetry stalled")
-        self.actuator.poll_status(timeout_s=0.0)
+        for line, status in self.actuator.poll_status(timeout_s=0.0).items():
+            if status is not self._status_seen.get(line):  # a new status came from this line
+                self._status_seen[line] = status
+                self._status_wall[line] = now
+        if self._actuator_watchdog and not acted and (self.frozen or not self._started):
+            self._watch_actuator(now)
         if self.publisher.due(now):
+            self._check_worker()
             self.publisher.publish(self.status())
         return acted
+
+    def _check_worker(self) -> None:
+        """Raise the alarm once when the wind-fit worker is lost (dead, or given up on)."""
+        runner = self.pipeline.fit_runner
+        if not self._worker_lost and not runner.check_worker():
+            self._worker_lost = True
+            reasons = getattr(runner, "fallback_reasons", [])
+            self.alarms.append(f"wind-fit worker lost ({reasons[-1] if reasons else 'unknown'}): fits run inline")
+
+    def _watch_actuator(self, now: float) -> None:
+        """The safe state for a line silent on the wall clock (the frame clock stands still)."""
+        if self.actuator.state == "safe":
+            return
+        timeout = self.config.links.actuator_status_timeout_s
+        silent = [line for line, t in self._status_wall.items() if now - t > timeout]
+        if silent:
+            self.actuator.safe_state(f"line {silent[0]} silent (no status for {timeout:g} s, telemetry stalled)"
+                                     if len(silent) == 1 else
+                                     f"lines {silent} silent (no status for {timeout:g} s, telemetry stalled)")
 
     def _receive(self, timeout_s: float):
         """The RTC client's next event; with ``links.busy_poll`` by spinning, not sleeping."""
@@ -333,17 +381,20 @@ class ControllerNode:
     # ------------------------------------------------------------------ status
 
     def verdict(self) -> str:
-        """``waiting``, ``ok``, ``frozen`` or ``safe`` (with the reason), as in the status message.
+        """``waiting``, ``ok``, ``degraded``, ``frozen`` or ``safe`` (with the reason), as in the status message.
 
-        ``ok`` only once frame sets are acted on: before the first one nothing is controlled.
+        ``ok`` only while frame sets are acted on (none yet: ``waiting``; none for the stall
+        timeout: ``frozen``) and every helper is alive (``degraded`` otherwise).
         """
         if self.actuator.state == "safe":
             reason = self.actuator.alarms[-1] if self.actuator.alarms else "fault"
             return f"safe: {reason}"
         if not self._started:
             return "waiting: no frame set yet"
-        if self.frozen:
+        if self.frozen or self.rtc.stalled:
             return "frozen: telemetry stalled"
+        if self._worker_lost:
+            return "degraded: wind-fit worker lost, fits inline"
         return "ok"
 
     def status(self) -> dict:
@@ -354,7 +405,7 @@ class ControllerNode:
         """
         counters = {"rtc": self.rtc.counters(), "actuator": self.actuator.counters(),
                     "freezes": self.freezes, "rtc restarts": self.rtc_restarts,
-                    "alarms": list(self.actuator.alarms),
+                    "alarms": list(self.actuator.alarms) + self.alarms,
                     "controller": self.controller.counters, "wind fits": self.wind_fit_counters()}
         return status_message(names=self.names, estimates=self.pipeline.estimates, pistons_m=self._last_pistons,
                               lines=self.actuator.lines, setpoints_m=self._last_setpoints,
@@ -364,7 +415,9 @@ class ControllerNode:
         """Where the wind fits ran, how many, how many fell back inline, the longest wait (s)."""
         pipeline = self.pipeline
         runner = pipeline.fit_runner
-        return {"runner": runner.kind, "fits": pipeline.fit_count, "fallbacks": int(runner.fallbacks),
+        return {"runner": runner.kind, "worker pid": getattr(runner, "worker_pid", None),
+                "worker alive": bool(runner.check_worker()),
+                "fits": pipeline.fit_count, "fallbacks": int(runner.fallbacks),
                 "fallback reasons": list(getattr(runner, "fallback_reasons", []))[-3:],
                 "longest wait s": pipeline.longest_fit_wait_s}
 

@@ -334,14 +334,16 @@ def test_an_rtc_restart_begins_a_new_stream_and_a_reordered_frame_stays_stale(li
     for counter in range(0, 10):
         _publish(rtc, counter, (200 + counter) * period)
     drain(client, 0.3, received)
+    # A restart needs CONFIRM consecutive frames of the new stream: the ones before are stale.
+    confirm = client.restart_confirm_frames
     counters = [r.frame_counter for r in received]
-    assert counters == list(range(100, 120)) + list(range(10))
-    assert [r.restarted for r in received] == [False] * 20 + [True] + [False] * 9
+    assert counters == list(range(100, 120)) + list(range(confirm - 1, 10))
+    assert [r.restarted for r in received] == [False] * 20 + [True] + [False] * (10 - confirm)
     assert client.restarts == {"A": 1, "B": 1}
-    assert dict(client.ledgers["A"].dropped) == {"stale": 1}
+    assert dict(client.ledgers["A"].dropped) == {"stale": 1 + confirm - 1}
     # B's 120 was pending when A restarted (A's restart keeps it: no A frame in it); B's
     # restart drops it, as a set of the old stream that can no longer complete.
-    assert dict(client.ledgers["B"].dropped) == {"incomplete set": 1}
+    assert dict(client.ledgers["B"].dropped) == {"incomplete set": 1, "stale": confirm - 1}
     assert client.gaps == {"A": 0, "B": 0}
     assert client.counters()["A"]["restarts"] == 1
     assert_exact(client)
@@ -355,12 +357,35 @@ def test_a_restart_on_a_clock_that_starts_again_is_found_by_the_counter(link):
         _publish(rtc, counter, counter * 2_000_000)
     for counter in (600, 601):          # 919 back, older timestamps: reordered, stale
         _publish(rtc, counter, counter * 2_000_000)
-    for counter in (0, 1, 2):           # 1519 back: a restart although the clock restarted too
+    confirm = client.restart_confirm_frames
+    for counter in range(confirm + 2):  # 1519 back: a restart although the clock restarted too
         _publish(rtc, counter, counter * 2_000_000)
     drain(client, 0.3, received)
-    assert [r.frame_counter for r in received] == list(range(1500, 1520)) + [0, 1, 2]
+    assert [r.frame_counter for r in received] == list(range(1500, 1520)) + list(range(confirm - 1, confirm + 2))
     assert client.restarts == {"A": 1, "B": 1}
-    assert all(dict(client.ledgers[n].dropped) == {"stale": 2} for n in NAMES)
+    assert all(dict(client.ledgers[n].dropped) == {"stale": 2 + confirm - 1} for n in NAMES)
+    assert_exact(client)
+
+
+def test_one_replayed_frame_or_a_short_burst_is_no_restart(link):
+    """A frame 3000 back (later timestamp or not), or fewer than CONFIRM in a row between live
+    frames, is stale: the old stream goes on and P-REx is not reset."""
+    rtc, client = link()
+    received: list = []
+    confirm = client.restart_confirm_frames
+    for counter in range(5000, 5010):
+        _publish(rtc, counter, counter * 2_000_000)
+    _publish(rtc, 2000, 10**15)                       # one stray frame, 3000 back, "later"
+    for counter in range(5010, 5012):
+        _publish(rtc, counter, counter * 2_000_000)
+    for counter in range(100, 100 + confirm - 1):     # a replayed burst one short of a restart
+        _publish(rtc, counter, 10**15 + counter)
+    for counter in range(5012, 5015):                 # the live stream goes on
+        _publish(rtc, counter, counter * 2_000_000)
+    drain(client, 0.3, received)
+    assert [r.frame_counter for r in received] == list(range(5000, 5015))
+    assert not any(r.restarted for r in received) and client.restarts == {"A": 0, "B": 0}
+    assert all(dict(client.ledgers[n].dropped) == {"stale": 1 + confirm - 1} for n in NAMES)
     assert_exact(client)
 
 
@@ -372,11 +397,12 @@ def test_a_restart_drops_the_old_streams_pending_sets(link):
         _publish(rtc, counter, counter * 2_000_000)
     for counter in range(55, 58):       # B's frames of these never come (B is down)
         rtc.publish_frame("A", counter, counter * 2_000_000, *frame_arrays(counter))
-    for counter in range(0, 5):         # both restart
+    confirm = client.restart_confirm_frames
+    for counter in range(0, confirm + 4):  # both restart
         _publish(rtc, counter, (100 + counter) * 2_000_000)
     drain(client, 0.3, received)
-    assert [r.frame_counter for r in received] == [50, 51, 52, 53, 54, 0, 1, 2, 3, 4]
-    assert dict(client.ledgers["A"].dropped) == {"incomplete set": 3}
+    assert [r.frame_counter for r in received] == [50, 51, 52, 53, 54] + list(range(confirm - 1, confirm + 4))
+    assert dict(client.ledgers["A"].dropped) == {"incomplete set": 3, "stale": confirm - 1}
     assert client.pending_sets == 0 and client.counters()["frame sets"]["incomplete"] == 3
     assert_exact(client)
 

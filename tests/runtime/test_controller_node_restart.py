@@ -109,12 +109,16 @@ def test_after_a_restart_the_clock_runs_on_by_the_exposure_times(setup, static):
     assert resubscribed(node, again)
     # Down for 1 s: its first new exposure ends 1 s + one frame after the last old one.
     publish(again, static, range(0, 50), 10**15 + 99 * PERIOD_NS + 10**9 + PERIOD_NS)
-    act_on(node, 50)
+    # A restart needs a consistent new stream: its first CONFIRM - 1 frames are dropped as
+    # stale, the CONFIRM-th begins the new stream.
+    confirm = node.rtc.restart_confirm_frames
+    act_on(node, 50 - (confirm - 1))
     assert node.rtc_restarts == 1 and node.status()["counters"]["rtc restarts"] == 1
+    assert node.rtc.ledgers["U1"].dropped == {"stale": confirm - 1}
     assert node.last_counter == 49 and node.last_frame_index == 599 + 500 + 1 + 49
     log = np.array(node.log.frame_counter)
     assert np.all(np.diff(log) > 0), "the controller's frame index never runs backwards"
-    assert node.pipeline.frames == 50  # P-REx started over with the new stream
+    assert node.pipeline.frames == 50 - (confirm - 1)  # P-REx started over with the new stream
     assert node.actuator.state != "safe", node.actuator.alarms
 
 
@@ -128,9 +132,9 @@ def test_a_restart_with_other_static_data_holds_the_lines_and_says_what_changed(
                for name, data in static.items()}
     again = rtc(changed)
     assert resubscribed(node, again)
-    publish(again, changed, range(0, 5), 10**15 + 10**9)
+    publish(again, changed, range(0, node.rtc.restart_confirm_frames), 10**15 + 10**9)
     with pytest.raises(RTCRestartError, match=r"U1: interaction_matrix.*U1: loop_delay_frames 2 -> 3"):
-        act_on(node, 5)
+        act_on(node, 1)
     assert node.actuator.state == "hold" and node.actuator.last_reason == "RTC restarted with other static data"
     assert node.pipeline.frames == 20  # nothing of the new stream reached P-REx
 
