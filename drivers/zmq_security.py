@@ -300,11 +300,24 @@ def create_keys(directory: str | Path, names: list[str] | tuple[str, ...]) -> di
     -------
     dict
         ``name -> (public_file, secret_file)``.
+
+    Notes
+    -----
+    The folder is made (or set) mode 0700 and every key file 0600, and the files are written
+    under a umask of 077: a secret key is never readable by another user, not even between
+    its creation and the ``chmod``.
     """
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
+    directory.mkdir(parents=True, exist_ok=True, mode=0o700)
+    os.chmod(directory, 0o700)
     keys = {}
-    for name in names:
-        public, secret = zmq.auth.create_certificates(os.fspath(directory), name)
-        keys[name] = (Path(public), Path(secret))
+    previous = os.umask(0o077)
+    try:
+        for name in names:
+            public, secret = zmq.auth.create_certificates(os.fspath(directory), name)
+            for path in (public, secret):
+                os.chmod(path, 0o600)
+            keys[name] = (Path(public), Path(secret))
+    finally:
+        os.umask(previous)
     return keys

@@ -397,6 +397,26 @@ class ActuatorBackend(abc.ABC):
             else:
                 silent[i] = False  # a line that answers again may alarm again later
 
+    def bridge_clock(self, now_s: float) -> None:
+        """Move the controller clock forward over a gap in it (telemetry that stalled or lost frames).
+
+        The clock of `send` is the caller's frame clock, which stands still while no frames
+        come; statuses received meanwhile are stamped with the frame time before the gap.
+        A line that reported during the gap is taken as having reported at ``now_s``, so
+        the jump does not read as silence; a line silent since before the gap stays so.
+
+        Parameters
+        ----------
+        now_s : float
+            The clock after the gap, s (at least the present one).
+        """
+        if self._now_s is None:
+            self._tick_clock(now_s)
+            return
+        before = self._now_s
+        now = self._tick_clock(max(float(now_s), before))
+        self._last_status_s = [now if t >= before else t for t in self._last_status_s]
+
     def in_sync(self) -> bool:
         """True when every line's latest status echoes the last command sent to it.
 

@@ -95,9 +95,11 @@ class DelayLineNode:
     ----------
     line : int
         Delay-line index.
-    stroke_m : float, default 30
+    stroke_m : float, default 60.00003
         Half-range around ``centre_m`` the node accepts, m; beyond, the setpoint is clipped
-        and ``F_StrokeLimit`` raised. The default is the VLTI carriage's 60 m stroke.
+        and ``F_StrokeLimit`` raised. The default is the VLTI delay line's: carriage 60 m plus
+        piezo 30 um, the controller's ``actuator_limits.stroke_m`` of the embedded preset (the
+        plant's node takes ``delay_line.carriage_stroke_m + piezo_stroke_m``).
     centre_m : float, default 0
         Centre of the stroke, m; also the initial position.
     max_step_m : float, optional
@@ -126,7 +128,7 @@ class DelayLineNode:
         self,
         line: int,
         *,
-        stroke_m: float = 30.0,
+        stroke_m: float = 60.00003,
         centre_m: float = 0.0,
         max_step_m: float | None = None,
         watchdog_s: float = 0.05,
@@ -223,9 +225,15 @@ class DelayLineNode:
             self._enter("hold")
 
     def on_bad_frame(self, reason: str) -> None:
-        """A frame was discarded (checksum, length, unknown id...): raises ``F_Checksum``."""
+        """A frame was discarded (checksum, length, unknown id...).
+
+        Raises ``F_Checksum`` only for what the bit means, a CAN checksum (docs/protocol.md
+        section 5); any other reason is counted and answered by nothing but the next
+        periodic status (section "Receiver obligations").
+        """
         self.counts["bad frames"] += 1
-        self._events |= DelayLineFault.CHECKSUM
+        if reason == "checksum":
+            self._events |= DelayLineFault.CHECKSUM
 
     def on_bus_error(self) -> None:
         """The node saw CAN error frames or went error-passive: raises ``F_BusError``."""

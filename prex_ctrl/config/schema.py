@@ -304,8 +304,9 @@ class LinksConfig:
         Largest ``|slope|`` of a valid subaperture the controller accepts, m/m; a frame with
         a larger one is dropped as ``out of range`` (default: 10 x a 2 arcsec field of view).
     max_dm_command : float or None
-        Largest ``|DM command|`` accepted (units of the interaction matrix's columns); None:
-        any finite value.
+        Largest ``|DM command|`` accepted (units of the interaction matrix's columns): far
+        beyond any DM's range in any unit (volts, metres, DAC counts), it stops numbers that
+        would overflow the pseudo-open-loop slopes; None: any finite value.
     """
 
     telemetry_endpoint: str = "ipc:///tmp/prex-rtc-telemetry"
@@ -328,7 +329,7 @@ class LinksConfig:
     start_timeout_s: float = bounded(1.0, 3600.0, default=120.0)
     rtc_pixel_scale_arcsec: float | None = positive(default=None)
     max_slope_rad: float = positive(default=1e-4)
-    max_dm_command: float | None = positive(default=None)
+    max_dm_command: float | None = positive(default=1e9)
 
     def check(self, path: str) -> None:
         if self.actuator not in ACTUATOR_BACKENDS:

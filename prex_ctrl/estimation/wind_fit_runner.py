@@ -281,7 +281,8 @@ class ProcessFitRunner:
     start_timeout_s : float, default 120
         Time the worker may take to start and compile its kernels, s.
     timeout_s : float, default 5
-        Longest ``collect`` waits for a result before computing it inline, s.
+        Longest ``collect`` waits for a result before computing it inline, s (while it
+        waits, `idle` is called, if set).
     nice : int, default 5
         Niceness added to the worker (lower priority than the frame path).
 
@@ -307,6 +308,10 @@ class ProcessFitRunner:
                                      name="prex-wind-fit", daemon=True)
         self.fallbacks = 0
         self.fallback_reasons: list[str] = []
+        #: Called as ``idle(waited_s)`` every `idle_slice_s` while `collect` waits for the
+        #: worker (None: wait without returning to the caller).
+        self.idle: Callable[[float], None] | None = None
+        self.idle_slice_s = 0.01
         self._alive = False
         self._pending: dict[int, int] = {}  # ticket -> end frame
         self._results: dict[int, FitResult] = {}
@@ -362,6 +367,13 @@ class ProcessFitRunner:
         deadline = t0 + self.timeout_s
         while True:
             remaining = deadline - time.perf_counter()
+            if self.idle is not None and remaining > 0:
+                # In slices, so that the caller stays alive (its status, its holds) while it waits.
+                if not multiprocessing.connection.wait([self._conn, self._process.sentinel],
+                                                       min(remaining, self.idle_slice_s)):
+                    self.idle(time.perf_counter() - t0)
+                    continue
+                remaining = deadline - time.perf_counter()
             try:
                 # The sentinel too: a worker that dies mid-fit is noticed at once, not at the timeout.
                 ready = remaining > 0 and self._conn in multiprocessing.connection.wait(

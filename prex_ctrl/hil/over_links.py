@@ -70,8 +70,10 @@ def private_links(config: PlantConfig, directory: Path, transport: Transport = "
         ep = {n: f"tcp://127.0.0.1:{_free_tcp_port()}" for n in names}
         keys = create_keys(directory / "keys", ["server", "client"])
         clients = directory / "authorized"
-        clients.mkdir()
-        (clients / Path(keys["client"][0]).name).write_bytes(Path(keys["client"][0]).read_bytes())
+        clients.mkdir(mode=0o700)
+        authorised = clients / Path(keys["client"][0]).name
+        authorised.write_bytes(Path(keys["client"][0]).read_bytes())
+        authorised.chmod(0o600)
         security = dataclasses.replace(
             config.links.security, curve=True, allow_plain=False,
             server_public_key_file=str(keys["server"][0]), server_secret_key_file=str(keys["server"][1]),

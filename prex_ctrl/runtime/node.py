@@ -55,6 +55,8 @@ from prex_ctrl.runtime.status import PROTOCOL, ControllerLog, StatusPublisher, s
 __all__ = ["FIT_HISTORY_UNRECORDED", "PROTOCOL", "ControllerLog", "ControllerNode", "RTCRestartError",
            "static_changes"]
 
+#: Longest wait for the wind-fit worker's answer before it is given up, s.
+FIT_WAIT_S = 1.0
 #: Wind updates the pipeline keeps when the node does not record (one a second: the last 10 s; the status stream carries each).
 FIT_HISTORY_UNRECORDED = 10
 
@@ -154,9 +156,9 @@ class ControllerNode:
         options = {"fit_history_limit": None if record else FIT_HISTORY_UNRECORDED, **(pipeline_options or {})}
         runner = options.pop("fit_runner", config.controller.wind_fit_runner)
         if runner == "process" and "fit_runner_options" not in options:
-            # The frame path never waits for a late worker longer than a stall: beyond it the
-            # worker is given up (alarm, inline fits), and the status and holds go out on time.
-            options["fit_runner_options"] = {"timeout_s": links.stall_timeout_s}
+            # A worker that does not answer within a second is given up (alarm, inline fits):
+            # --seconds and a Ctrl-C are never held up longer than that.
+            options["fit_runner_options"] = {"timeout_s": FIT_WAIT_S}
         with make_pipeline(config, geometry, fit_runner="inline", **options) as throwaway:  # compile now, not mid-loop
             _warm_up(throwaway, geometry.subap_mask, geometry.n_commands)
         self.pipeline = make_pipeline(config, geometry, fit_runner=runner, **options)
@@ -194,6 +196,9 @@ class ControllerNode:
         self._actuator_watchdog = bool(actuator_watchdog)
         self._status_wall = {line: time.monotonic() for line in self.actuator.lines}
         self._status_seen: dict[int, object] = {}
+        self._waiting_for_fit = False
+        if hasattr(self.pipeline.fit_runner, "idle"):
+            self.pipeline.fit_runner.idle = self._while_fit_waits
 
     # ------------------------------------------------------------------ start-up
 
@@ -250,6 +255,23 @@ class ControllerNode:
             self.publisher.publish(self.status())
         return acted
 
+    def _while_fit_waits(self, waited_s: float) -> None:
+        """Liveness while the frame path waits for the wind-fit worker (a loaded machine, a
+        stopped worker): the status goes on at its rate and, past the stall timeout, the lines
+        hold (this frame's setpoints come late: nothing is being acted on meanwhile)."""
+        now = time.monotonic()
+        for line, status in self.actuator.poll_status(timeout_s=0.0).items():
+            if status is not self._status_seen.get(line):
+                self._status_seen[line] = status
+                self._status_wall[line] = now
+        if waited_s > self.config.links.stall_timeout_s and not self._waiting_for_fit:
+            self._waiting_for_fit = True
+            self.freezes += 1
+            self.actuator.hold("waiting for the wind-fit worker")
+        if self.publisher.due(now):
+            self._check_worker()
+            self.publisher.publish(self.status())
+
     def _check_worker(self) -> None:
         """Raise the alarm once when the wind-fit worker is lost (dead, or given up on)."""
         runner = self.pipeline.fit_runner
@@ -292,13 +314,17 @@ class ControllerNode:
         index = frames.frame_counter + self._index_offset
         t = index / self.frame_rate_hz
         out = self.pipeline.on_frames(res, cmd, t)
+        self._waiting_for_fit = False
         if self.mode == MODE_PREX_WOOFER:
             sp = self.controller.on_ao_frame(out.pistons, quality=out.quality, wind_state=out.wind_state, now_s=t)
         else:
             sp = self.controller.on_ao_frame(None)
         # The actuator's clock (heartbeats, silent-line timeout) is the frame clock too: a
         # lock-stepped plant's node reports on simulated time, and a telemetry stall (no
-        # frames, lines holding) must not read as a silent actuator.
+        # frames, lines holding) must not read as a silent actuator. After a gap (a stall,
+        # frames lost) the clock jumps: the statuses of the gap count as of now.
+        if self.last_frame_index is not None and index - self.last_frame_index > 1:
+            self.actuator.bridge_clock(t)
         self.actuator.send(sp, now_s=t)
         self.last_counter = frames.frame_counter
         self.last_frame_index = index
@@ -391,6 +417,8 @@ class ControllerNode:
             return f"safe: {reason}"
         if not self._started:
             return "waiting: no frame set yet"
+        if self._waiting_for_fit:
+            return "frozen: waiting for the wind-fit worker"
         if self.frozen or self.rtc.stalled:
             return "frozen: telemetry stalled"
         if self._worker_lost:

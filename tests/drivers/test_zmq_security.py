@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import stat
 import shutil
 import time
 import uuid
@@ -240,6 +242,18 @@ def test_create_keys_writes_loadable_pairs(tmp_path):
     pub_a, sec_a = (zmq.auth.load_certificate(str(p)) for p in made["a"])
     assert pub_a[1] is None and sec_a[0] == pub_a[0] and len(sec_a[1]) == 40
     assert zmq.auth.load_certificate(str(made["b"][0]))[0] != pub_a[0]
+
+
+def test_key_files_are_0600_and_their_folder_0700_whatever_the_umask(tmp_path):
+    previous = os.umask(0o022)  # the usual umask, which would give 644 files
+    try:
+        made = create_keys(tmp_path / "k", ["a"])
+        again = create_keys(tmp_path / "k", ["b"])  # an existing folder is tightened too
+    finally:
+        os.umask(previous)
+    assert stat.S_IMODE((tmp_path / "k").stat().st_mode) == 0o700
+    for path in (*made["a"], *again["b"]):
+        assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
 
 
 def test_one_authenticator_per_context(keys, tmp_path):
