@@ -128,8 +128,10 @@ def _emulate_rtc(config) -> int:
                 now = time.perf_counter()
                 if now >= next_line:
                     behind = now - (start + (tick + 1) * plant.dt_s)
+                    where = ("" if positions is None else
+                             ", delay lines at " + " ".join(f"{x * 1e6:+.3f}" for x in positions) + " um")
                     print(f"prex emulate rtc: {step.time_s:7.1f} s, {frames} AO frames, "
-                          f"{max(0.0, behind) * 1e3:.0f} ms behind real time", file=sys.stderr, flush=True)
+                          f"{max(0.0, behind) * 1e3:.0f} ms behind real time{where}", file=sys.stderr, flush=True)
                     next_line = now + 1.0
     finally:
         if status_sub is not None:
@@ -157,10 +159,10 @@ def _emulate_delay_lines(config, seconds: float | None) -> int:
                 node.poll(time.monotonic() - start, timeout_s=0.005)
                 now = time.monotonic()
                 if now >= next_line:
-                    lines = node.counters()["lines"]
+                    modes = [node.nodes[line].mode for line in node.lines]
                     print("prex emulate delay-lines: " + "  ".join(
-                        f"{line}: {c['mode']} {node.nodes[int(line)].position_m * 1e6:+.3f} um"
-                        for line, c in lines.items()) + f"  (commands {node.ledger.received})",
+                        f"{line}: {mode} {x * 1e6:+.3f} um" for line, mode, x in zip(node.lines, modes, node.positions_m))
+                        + f"  (messages {node.ledger.received}, statuses {node.status_sent})",
                         file=sys.stderr, flush=True)
                     next_line = now + 1.0
     finally:
