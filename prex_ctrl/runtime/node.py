@@ -21,7 +21,9 @@ Policy, per event:
 - with ``actuator_watchdog`` (``prex run``): no status from a line for
   ``links.actuator_status_timeout_s`` of wall time while no frames are acted on (the
   backend's own watchdog runs on the frame clock, which stops with the telemetry) -> the
-  safe state;
+  safe state. Only for a line that has shown it reports on its own (two statuses with the
+  same echo: a periodic one, docs/protocol.md section 4); a lock-stepped plant's node
+  reports on simulated time, which stands still when the plant does;
 - an actuator alarm (send failures beyond the retries, bus-off, a silent or faulty line, a
   setpoint outside the backend's envelope: the controller's limiter and the link disagree)
   -> the backend is in its safe state; the loop keeps receiving and reporting, commands
@@ -196,6 +198,7 @@ class ControllerNode:
         self._actuator_watchdog = bool(actuator_watchdog)
         self._status_wall = {line: time.monotonic() for line in self.actuator.lines}
         self._status_seen: dict[int, object] = {}
+        self._reports_alone: set[int] = set()  # lines seen sending periodic statuses
         self._waiting_for_fit = False
         if hasattr(self.pipeline.fit_runner, "idle"):
             self.pipeline.fit_runner.idle = self._while_fit_waits
@@ -244,10 +247,7 @@ class ControllerNode:
             self.frozen = True
             self.freezes += 1
             self.actuator.hold("telemetry stalled")
-        for line, status in self.actuator.poll_status(timeout_s=0.0).items():
-            if status is not self._status_seen.get(line):  # a new status came from this line
-                self._status_seen[line] = status
-                self._status_wall[line] = now
+        self._note_statuses(now)
         if self._actuator_watchdog and not acted and (self.frozen or not self._started):
             self._watch_actuator(now)
         if self.publisher.due(now):
@@ -260,10 +260,7 @@ class ControllerNode:
         stopped worker): the status goes on at its rate and, past the stall timeout, the lines
         hold (this frame's setpoints come late: nothing is being acted on meanwhile)."""
         now = time.monotonic()
-        for line, status in self.actuator.poll_status(timeout_s=0.0).items():
-            if status is not self._status_seen.get(line):
-                self._status_seen[line] = status
-                self._status_wall[line] = now
+        self._note_statuses(now)
         if waited_s > self.config.links.stall_timeout_s and not self._waiting_for_fit:
             self._waiting_for_fit = True
             self.freezes += 1
@@ -271,6 +268,16 @@ class ControllerNode:
         if self.publisher.due(now):
             self._check_worker()
             self.publisher.publish(self.status())
+
+    def _note_statuses(self, now: float) -> None:
+        """Drain the actuator's statuses; note when each line last reported, and whether on its own."""
+        for line, status in self.actuator.poll_status(timeout_s=0.0).items():
+            previous = self._status_seen.get(line)
+            if status is not previous:  # a new status came from this line
+                if previous is not None and status.sequence_echo == previous.sequence_echo:
+                    self._reports_alone.add(line)  # no new command echoed: a periodic status
+                self._status_seen[line] = status
+                self._status_wall[line] = now
 
     def _check_worker(self) -> None:
         """Raise the alarm once when the wind-fit worker is lost (dead, or given up on)."""
@@ -285,7 +292,7 @@ class ControllerNode:
         if self.actuator.state == "safe":
             return
         timeout = self.config.links.actuator_status_timeout_s
-        silent = [line for line, t in self._status_wall.items() if now - t > timeout]
+        silent = [line for line, t in self._status_wall.items() if line in self._reports_alone and now - t > timeout]
         if silent:
             self.actuator.safe_state(f"line {silent[0]} silent (no status for {timeout:g} s, telemetry stalled)"
                                      if len(silent) == 1 else

@@ -61,7 +61,7 @@ def test_prex_run_closes_the_loop_on_the_configured_links_and_publishes_its_stat
                 topic, body = display.recv_multipart()
                 statuses.append(json.loads(body))
         plant.join(timeout=30)
-        run.send_signal(2)  # Ctrl-C: the loop leaves the delay lines holding and prints its status
+        run.send_signal(2)  # Ctrl-C: the loop leaves the delay lines holding, prints its status, exits 130
         out, err = run.communicate(timeout=60)
     finally:
         display.close(0)
@@ -69,7 +69,7 @@ def test_prex_run_closes_the_loop_on_the_configured_links_and_publishes_its_stat
         if plant.is_alive():
             plant.terminate()
     assert plant.exitcode == 0
-    assert run.returncode == 0, err
+    assert run.returncode == 130 and "Traceback" not in err, err  # 128 + SIGINT, after a clean stop
     final = json.loads(out)
     truth = PlantRun.load(result)
     frames = int(SECONDS * config.ao.frame_rate_hz)

@@ -441,19 +441,28 @@ def test_sigterm_ends_prex_run_with_143_one_line_and_no_orphans(session):
 
 
 def test_sigint_while_connecting_ends_prex_run_with_130_and_no_traceback(tmp_path):
-    """No RTC at the endpoints: prex run retries its static request; Ctrl-C stops it at once."""
+    """An RTC that takes the static request and never answers: prex run waits in its retries
+    (30 x 1 s); Ctrl-C there ends it at once, cleanly."""
+    import zmq
+
     from tests.hostile.conftest import write_site
 
     site = write_site(tmp_path)
+    ctx = zmq.Context()
+    mute = ctx.socket(zmq.ROUTER)  # takes requests, never replies
+    mute.setsockopt(zmq.LINGER, 0)
+    mute.bind(f"ipc://{tmp_path}/static")
     proc = subprocess.Popen([sys.executable, "-m", "prex_ctrl.cli", "run", "--config", str(site)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(3.0)  # importing, then inside the retries (30 x 1 s)
-        assert proc.poll() is None
+        assert mute.poll(300_000), "no static request"  # start-up guard: prex run is connecting now
+        mute.recv_multipart()
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
+        mute.close(0)
+        ctx.term()
     assert proc.returncode == 130, err
     assert "Traceback" not in err and err.count("interrupted (SIGINT)") == 1

@@ -116,73 +116,85 @@ class FakeRTC:
 
 
 class FakeDelayLines:
-    """Delay-line nodes (sections 3-4): command SUB and status PUB bound, a status per line after
-    every command and every 50 ms, echoing the last sequence; every command recorded."""
+    """Delay-line nodes (sections 3-4) in a process of their own (a loaded test process must not
+    make them late): command SUB and status PUB bound, a status per line after every command
+    and every 50 ms, echoing the last sequence; every command recorded (`commands`)."""
 
     def __init__(self, ctx: zmq.Context, command_endpoint: str, status_endpoint: str, lines: list[int]) -> None:
-        self.ctx, self.command_endpoint, self.status_endpoint = ctx, command_endpoint, status_endpoint
+        import multiprocessing
+
+        self.command_endpoint, self.status_endpoint = command_endpoint, status_endpoint
         self.lines = list(lines)
-        self.commands: list[Command] = []
-        self.bad = 0
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
+        self._mp = multiprocessing.get_context("spawn")
+        self._queue = self._mp.Queue()
+        self._commands: list[Command] = []
+        self._process = None
+
+    @property
+    def commands(self) -> list[Command]:
+        """Every command received so far, in arrival order."""
+        import queue
+
+        while True:
+            try:
+                self._commands.extend(Command(*c) for c in self._queue.get_nowait())
+            except queue.Empty:
+                return self._commands
 
     def start(self) -> None:
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._serve, daemon=True)
-        self._thread.start()
+        self._process = self._mp.Process(target=_serve_delay_lines, daemon=True,
+                                         args=(self.command_endpoint, self.status_endpoint, self.lines, self._queue))
+        self._process.start()
 
     def kill(self) -> None:
-        """Stop answering and release the endpoints (a node that died)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
-        self._thread = None
+        """The node dies (SIGKILL): no more statuses, the endpoints released."""
+        if self._process is not None and self._process.is_alive():
+            self._process.kill()
+            self._process.join(timeout=5)
+        self._process = None
 
-    def _serve(self) -> None:
-        sub = self.ctx.socket(zmq.SUB)
-        pub = self.ctx.socket(zmq.PUB)
-        for s in (sub, pub):
-            s.setsockopt(zmq.LINGER, 0)
-        sub.setsockopt(zmq.SUBSCRIBE, b"dl/")
-        sub.bind(self.command_endpoint)
-        pub.bind(self.status_endpoint)
-        seq = {line: 0 for line in self.lines}
-        pos = {line: 0 for line in self.lines}
-        next_status = 0.0
-        try:
-            while not self._stop.is_set():
-                answered = set()
-                if sub.poll(10):
-                    while True:
-                        try:
-                            parts = sub.recv_multipart(zmq.NOBLOCK)
-                        except zmq.Again:
-                            break
-                        now = time.time_ns()
-                        if len(parts) != 2 or len(parts[1]) != COMMAND.size:
-                            self.bad += 1
-                            continue
-                        magic, version, line, sequence, ts, sp, cmd = COMMAND.unpack(parts[1])
-                        if magic != b"PRXA" or version != VERSION or line not in seq:
-                            self.bad += 1
-                            continue
-                        self.commands.append(Command(now, line, sequence, ts, sp, cmd))
-                        seq[line] = sequence
-                        if cmd == TRACK:
-                            pos[line] = sp
-                        answered.add(line)
-                due = time.monotonic() >= next_status
-                for line in self.lines:
-                    if due or line in answered:
-                        pub.send_multipart([f"dls/{line}".encode(),
-                                            STATUS.pack(b"PRXD", VERSION, line, seq[line], time.time_ns(),
-                                                        pos[line], 0)])
-                if due:
-                    next_status = time.monotonic() + 0.05
-        finally:
-            sub.close(0)
-            pub.close(0)
+
+def _serve_delay_lines(command_endpoint: str, status_endpoint: str, lines: list[int], out) -> None:
+    ctx = zmq.Context()
+    sub = ctx.socket(zmq.SUB)
+    pub = ctx.socket(zmq.PUB)
+    for s in (sub, pub):
+        s.setsockopt(zmq.LINGER, 0)
+    sub.setsockopt(zmq.SUBSCRIBE, b"dl/")
+    sub.bind(command_endpoint)
+    pub.bind(status_endpoint)
+    seq = {line: 0 for line in lines}
+    pos = {line: 0 for line in lines}
+    next_status = 0.0
+    while True:
+        answered = set()
+        batch = []
+        if sub.poll(10):
+            while True:
+                try:
+                    parts = sub.recv_multipart(zmq.NOBLOCK)
+                except zmq.Again:
+                    break
+                now = time.time_ns()
+                if len(parts) != 2 or len(parts[1]) != COMMAND.size:
+                    continue
+                magic, version, line, sequence, ts, sp, cmd = COMMAND.unpack(parts[1])
+                if magic != b"PRXA" or version != VERSION or line not in seq:
+                    continue
+                batch.append((now, line, sequence, ts, sp, cmd))
+                seq[line] = sequence
+                if cmd == TRACK:
+                    pos[line] = sp
+                answered.add(line)
+        if batch:
+            out.put(batch)
+        due = time.monotonic() >= next_status
+        for line in lines:
+            if due or line in answered:
+                pub.send_multipart([f"dls/{line}".encode(),
+                                    STATUS.pack(b"PRXD", VERSION, line, seq[line], time.time_ns(), pos[line], 0)])
+        if due:
+            next_status = time.monotonic() + 0.05
 
 
 @dataclass
