@@ -19,8 +19,8 @@ Policy, per event:
   status period, not at the next fit) -> an alarm, the fits run inline, the status says
   ``degraded``;
 - with ``actuator_watchdog`` (``prex run``): no status from a line for
-  ``links.actuator_status_timeout_s`` of wall time while no frames are acted on (the
-  backend's own watchdog runs on the frame clock, which stops with the telemetry) -> the
+  ``links.actuator_status_timeout_s`` of wall time (the backend's own watchdog runs on the
+  frame clock, which stops with the telemetry and runs slow when frames come late) -> the
   safe state. Only for a line that has shown it reports on its own (two statuses with the
   same echo: a periodic one, docs/protocol.md section 4); a lock-stepped plant's node
   reports on simulated time, which stands still when the plant does;
@@ -116,9 +116,8 @@ class ControllerNode:
         production loop, whose memory must stay flat over a night: it keeps the last
         :data:`FIT_HISTORY_UNRECORDED` wind updates.
     actuator_watchdog : bool
-        Watch the delay lines' statuses on the wall clock while no frames are acted on (see
-        the module docstring); off for lock-stepped HIL runs, whose plant answers on its
-        simulated clock.
+        Watch the delay lines' statuses on the wall clock too (see the module docstring);
+        off for lock-stepped HIL runs, whose plant answers on its simulated clock.
     """
 
     def __init__(self, config: Config, mode: str, woofer_gain: float, crossover_hz: float, *,
@@ -247,8 +246,9 @@ class ControllerNode:
             self.frozen = True
             self.freezes += 1
             self.actuator.hold("telemetry stalled")
+            self.publisher.expedite()  # "frozen" goes out now, not at the next period
         self._note_statuses(now)
-        if self._actuator_watchdog and not acted and (self.frozen or not self._started):
+        if self._actuator_watchdog:
             self._watch_actuator(now)
         if self.publisher.due(now):
             self._check_worker()
@@ -288,15 +288,14 @@ class ControllerNode:
             self.alarms.append(f"wind-fit worker lost ({reasons[-1] if reasons else 'unknown'}): fits run inline")
 
     def _watch_actuator(self, now: float) -> None:
-        """The safe state for a line silent on the wall clock (the frame clock stands still)."""
+        """The safe state for a line silent on the wall clock (the frame clock may stand still)."""
         if self.actuator.state == "safe":
             return
         timeout = self.config.links.actuator_status_timeout_s
         silent = [line for line, t in self._status_wall.items() if line in self._reports_alone and now - t > timeout]
         if silent:
-            self.actuator.safe_state(f"line {silent[0]} silent (no status for {timeout:g} s, telemetry stalled)"
-                                     if len(silent) == 1 else
-                                     f"lines {silent} silent (no status for {timeout:g} s, telemetry stalled)")
+            self.actuator.safe_state(f"line {silent[0]} silent (no status for {timeout:g} s)" if len(silent) == 1
+                                     else f"lines {silent} silent (no status for {timeout:g} s)")
 
     def _receive(self, timeout_s: float):
         """The RTC client's next event; with ``links.busy_poll`` by spinning, not sleeping."""
@@ -315,6 +314,8 @@ class ControllerNode:
             self._started = True
         elif frames.restarted:
             self._on_rtc_restart(frames)
+        if self.frozen:
+            self.publisher.expedite()  # acting again: say so now
         self.frozen = False
         res = np.stack([frames.frames[name].residual_slopes for name in self.names])  # m/m: the RTC client converts
         cmd = np.stack([frames.frames[name].commands for name in self.names])

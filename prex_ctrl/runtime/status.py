@@ -167,6 +167,10 @@ class StatusPublisher:
         self._next_s = now_s + self._period_s
         return True
 
+    def expedite(self) -> None:
+        """Make the next :meth:`due` true at once: a change of state goes out without waiting a period."""
+        self._next_s = 0.0
+
     def publish(self, status: Mapping[str, Any]) -> None:
         """Send one status object (made :func:`json_safe`) without blocking."""
         import zmq
