@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     # SIGINT and SIGTERM raise Interrupted (prex_ctrl.cli.interrupts): leaving the `with`
     # leaves the lines holding, stops the wind-fit worker and closes the links.
     with ControllerNode(config, ctl.mode, ctl.woofer_gain, ctl.crossover_hz, record=False,
-                        actuator_watchdog=True) as node:
+                        realtime=True) as node:
         print(f"prex run: {config.name}, mode {ctl.mode}, telemetry {config.links.telemetry_endpoint}, "
               f"actuator {config.links.actuator}", file=sys.stderr)
         try:

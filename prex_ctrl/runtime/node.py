@@ -18,12 +18,15 @@ Policy, per event:
 - the wind-fit worker dead or not answering (checked on its process sentinel at every
   status period, not at the next fit) -> an alarm, the fits run inline, the status says
   ``degraded``;
-- with ``actuator_watchdog`` (``prex run``): no status from a line for
-  ``links.actuator_status_timeout_s`` of wall time (the backend's own watchdog runs on the
-  frame clock, which stops with the telemetry and runs slow when frames come late) -> the
-  safe state. Only for a line that has shown it reports on its own (two statuses with the
-  same echo: a periodic one, docs/protocol.md section 4); a lock-stepped plant's node
-  reports on simulated time, which stands still when the plant does;
+- the frame path waiting for the wind-fit worker -> the status goes on at its rate; in
+  ``realtime`` (``prex run``), past ``links.stall_timeout_s`` the lines hold, and after
+  :data:`FIT_WAIT_S` the worker is given up;
+- in ``realtime``: no status from a line for ``links.actuator_status_timeout_s`` of wall time
+  (the backend's own watchdog runs on the frame clock, which stops with the telemetry and
+  runs slow when frames come late) -> the safe state. Only for a line that has shown it
+  reports on its own (two statuses with the same echo: a periodic one, docs/protocol.md
+  section 4); a lock-stepped plant's node reports on simulated time, which stands still when
+  the plant does;
 - an actuator alarm (send failures beyond the retries, bus-off, a silent or faulty line, a
   setpoint outside the backend's envelope: the controller's limiter and the link disagree)
   -> the backend is in its safe state; the loop keeps receiving and reporting, commands
@@ -115,14 +118,16 @@ class ControllerNode:
         Keep the per-frame :class:`ControllerLog` and every wind update (HIL runs); off for the
         production loop, whose memory must stay flat over a night: it keeps the last
         :data:`FIT_HISTORY_UNRECORDED` wind updates.
-    actuator_watchdog : bool
-        Watch the delay lines' statuses on the wall clock too (see the module docstring);
-        off for lock-stepped HIL runs, whose plant answers on its simulated clock.
+    realtime : bool
+        The devices run on the wall clock (``prex run``): silent lines are also watched on
+        it, a late wind-fit worker holds the lines past the stall timeout and is given up
+        after :data:`FIT_WAIT_S` (see the module docstring). Off for lock-stepped HIL runs,
+        whose plant waits for the controller and answers on its simulated clock.
     """
 
     def __init__(self, config: Config, mode: str, woofer_gain: float, crossover_hz: float, *,
                  pipeline_options: dict | None = None, controller_options: dict | None = None,
-                 context=None, record: bool = True, actuator_watchdog: bool = False) -> None:
+                 context=None, record: bool = True, realtime: bool = False) -> None:
         import zmq
 
         from drivers.actuators import open_actuator
@@ -156,7 +161,7 @@ class ControllerNode:
         self.static = static  # what the pipeline was built for: an RTC restart must serve the same
         options = {"fit_history_limit": None if record else FIT_HISTORY_UNRECORDED, **(pipeline_options or {})}
         runner = options.pop("fit_runner", config.controller.wind_fit_runner)
-        if runner == "process" and "fit_runner_options" not in options:
+        if realtime and runner == "process" and "fit_runner_options" not in options:
             # A worker that does not answer within a second is given up (alarm, inline fits):
             # --seconds and a Ctrl-C are never held up longer than that.
             options["fit_runner_options"] = {"timeout_s": FIT_WAIT_S}
@@ -194,7 +199,7 @@ class ControllerNode:
         #: The node's own alarms (the actuator's are ``actuator.alarms``), oldest first.
         self.alarms: list[str] = []
         self._worker_lost = False
-        self._actuator_watchdog = bool(actuator_watchdog)
+        self._realtime = bool(realtime)
         self._status_wall = {line: time.monotonic() for line in self.actuator.lines}
         self._status_seen: dict[int, object] = {}
         self._reports_alone: set[int] = set()  # lines seen sending periodic statuses
@@ -248,7 +253,7 @@ class ControllerNode:
             self.actuator.hold("telemetry stalled")
             self.publisher.expedite()  # "frozen" goes out now, not at the next period
         self._note_statuses(now)
-        if self._actuator_watchdog:
+        if self._realtime:
             self._watch_actuator(now)
         if self.publisher.due(now):
             self._check_worker()
@@ -257,11 +262,11 @@ class ControllerNode:
 
     def _while_fit_waits(self, waited_s: float) -> None:
         """Liveness while the frame path waits for the wind-fit worker (a loaded machine, a
-        stopped worker): the status goes on at its rate and, past the stall timeout, the lines
-        hold (this frame's setpoints come late: nothing is being acted on meanwhile)."""
+        stopped worker): the status goes on at its rate and, in realtime, past the stall
+        timeout the lines hold (this frame's setpoints come late: nothing is acted on meanwhile)."""
         now = time.monotonic()
         self._note_statuses(now)
-        if waited_s > self.config.links.stall_timeout_s and not self._waiting_for_fit:
+        if self._realtime and waited_s > self.config.links.stall_timeout_s and not self._waiting_for_fit:
             self._waiting_for_fit = True
             self.freezes += 1
             self.actuator.hold("waiting for the wind-fit worker")
@@ -452,7 +457,7 @@ class ControllerNode:
         pipeline = self.pipeline
         runner = pipeline.fit_runner
         return {"runner": runner.kind, "worker pid": getattr(runner, "worker_pid", None),
-                "worker alive": bool(runner.check_worker()),
+                "worker alive": bool(getattr(runner, "alive", True)),
                 "fits": pipeline.fit_count, "fallbacks": int(runner.fallbacks),
                 "fallback reasons": list(getattr(runner, "fallback_reasons", []))[-3:],
                 "longest wait s": pipeline.longest_fit_wait_s}
