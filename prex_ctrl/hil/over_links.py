@@ -19,6 +19,7 @@ import socket
 import tempfile
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Literal
 
@@ -163,7 +164,8 @@ def run_over_links(
                             args=(os.getpid(), run_config, seconds, result_path, seed, record_dir,
                                   {"pacing": pacing, "start_timeout_s": start_timeout_s,
                                    **(plant_options or {})}), daemon=True)
-        plant.start()
+        with _sigint_ignored_in_children():
+            plant.start()
         node = None
         t_wall = time.perf_counter()
         try:
@@ -243,6 +245,24 @@ def _plant_child(parent_pid: int, *args) -> None:
     from hil_sim.nodes.plant_node import plant_process_main
 
     plant_process_main(*args)
+
+
+@contextmanager
+def _sigint_ignored_in_children():
+    """Start processes with SIGINT ignored from their first instruction (an ignored signal stays
+    ignored across exec, and Python then installs no KeyboardInterrupt handler): a Ctrl-C
+    during a child's start-up gives no traceback from it. Main thread only (else a no-op)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _die_with_parent(parent_pid: int) -> None:
