@@ -37,6 +37,7 @@ loop never stops for want of a worker.
 from __future__ import annotations
 
 import multiprocessing
+import multiprocessing.connection
 import os
 import signal
 import time
@@ -198,6 +199,10 @@ class InlineFitRunner:
         """Forget fits not collected yet (a reset)."""
         self._results.clear()
 
+    def check_worker(self) -> bool:
+        """Always True: the fits run in the caller's thread."""
+        return True
+
     def close(self) -> None:
         """Nothing to release."""
         self._results.clear()
@@ -266,6 +271,23 @@ def _single_threaded_blas():
             os.environ.pop(name, None)
 
 
+@contextmanager
+def _sigint_ignored():
+    """Start the worker with SIGINT ignored from its first instruction: an ignored signal stays
+    ignored across exec (Python then installs no KeyboardInterrupt handler), so a Ctrl-C
+    during its start-up gives no traceback from it. Main thread only (else a no-op)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 class ProcessFitRunner:
     """Fits in a spawned worker process on a shared-memory ring (module docstring).
 
@@ -276,7 +298,8 @@ class ProcessFitRunner:
     start_timeout_s : float, default 120
         Time the worker may take to start and compile its kernels, s.
     timeout_s : float, default 5
-        Longest ``collect`` waits for a result before computing it inline, s.
+        Longest ``collect`` waits for a result before computing it inline, s (while it
+        waits, `idle` is called, if set).
     nice : int, default 5
         Niceness added to the worker (lower priority than the frame path).
 
@@ -302,12 +325,16 @@ class ProcessFitRunner:
                                      name="prex-wind-fit", daemon=True)
         self.fallbacks = 0
         self.fallback_reasons: list[str] = []
+        #: Called as ``idle(waited_s)`` every `idle_slice_s` while `collect` waits for the
+        #: worker (None: wait without returning to the caller).
+        self.idle: Callable[[float], None] | None = None
+        self.idle_slice_s = 0.01
         self._alive = False
         self._pending: dict[int, int] = {}  # ticket -> end frame
         self._results: dict[int, FitResult] = {}
         self._tickets = 0
         try:
-            with _single_threaded_blas():
+            with _single_threaded_blas(), _sigint_ignored():
                 self._process.start()
             child.close()
             if not self._conn.poll(start_timeout_s):
@@ -357,8 +384,19 @@ class ProcessFitRunner:
         deadline = t0 + self.timeout_s
         while True:
             remaining = deadline - time.perf_counter()
+            if self.idle is not None and remaining > 0:
+                # In slices, so that the caller stays alive (its status, its holds) while it waits.
+                if not multiprocessing.connection.wait([self._conn, self._process.sentinel],
+                                                       min(remaining, self.idle_slice_s)):
+                    self.idle(time.perf_counter() - t0)
+                    continue
+                remaining = deadline - time.perf_counter()
             try:
-                ready = remaining > 0 and self._conn.poll(remaining)
+                # The sentinel too: a worker that dies mid-fit is noticed at once, not at the timeout.
+                ready = remaining > 0 and self._conn in multiprocessing.connection.wait(
+                    [self._conn, self._process.sentinel], remaining)
+                if not ready and remaining > 0 and not self._process.is_alive():
+                    raise EOFError(f"worker exited (exit code {self._process.exitcode})")
                 message = self._conn.recv() if ready else None
             except (EOFError, OSError) as exc:
                 self._lose_worker(f"pipe closed: {exc}")
@@ -382,6 +420,17 @@ class ProcessFitRunner:
         self._results.clear()
         self._pending.clear()
 
+    def check_worker(self) -> bool:
+        """Whether the worker is still taking fits; notices its death at once (its process sentinel).
+
+        Cheap (one non-blocking ``wait`` on the sentinel): the controller calls it at its
+        status rate, so a killed worker is reported before the next fit is due.
+        """
+        if self._alive and multiprocessing.connection.wait([self._process.sentinel], timeout=0):
+            self._process.join(timeout=0.1)
+            self._lose_worker(f"worker exited (exit code {self._process.exitcode})")
+        return self._alive
+
     def _inline(self, end_frame: int, wait_s: float, reason: str) -> FitResult:
         self.fallbacks += 1
         self.fallback_reasons.append(reason)
@@ -395,6 +444,7 @@ class ProcessFitRunner:
         self.fallback_reasons.append(reason)
         if self._process.is_alive():
             self._process.kill()  # SIGKILL: also ends a stopped (SIGSTOP) worker
+        self._process.join(timeout=1.0)  # reap it: no zombie for the rest of the run
 
     def close(self) -> None:
         """Stop the worker and release the shared memory."""

@@ -15,6 +15,18 @@ Policy, per event:
 - telemetry stalled longer than ``links.stall_timeout_s`` -> the tweeter is frozen (no
   frames, no increments) and the actuator holds its position; the first new frame set
   resumes tracking;
+- the wind-fit worker dead or not answering (checked on its process sentinel at every
+  status period, not at the next fit) -> an alarm, the fits run inline, the status says
+  ``degraded``;
+- the frame path waiting for the wind-fit worker -> the status goes on at its rate; in
+  ``realtime`` (``prex run``), past ``links.stall_timeout_s`` the lines hold, and after
+  :data:`FIT_WAIT_S` the worker is given up;
+- in ``realtime``: no status from a line for ``links.actuator_status_timeout_s`` of wall time
+  (the backend's own watchdog runs on the frame clock, which stops with the telemetry and
+  runs slow when frames come late) -> the safe state. Only for a line that has shown it
+  reports on its own (two statuses with the same echo: a periodic one, docs/protocol.md
+  section 4); a lock-stepped plant's node reports on simulated time, which stands still when
+  the plant does;
 - an actuator alarm (send failures beyond the retries, bus-off, a silent or faulty line, a
   setpoint outside the backend's envelope: the controller's limiter and the link disagree)
   -> the backend is in its safe state; the loop keeps receiving and reporting, commands
@@ -48,6 +60,8 @@ from prex_ctrl.runtime.status import PROTOCOL, ControllerLog, StatusPublisher, s
 __all__ = ["FIT_HISTORY_UNRECORDED", "PROTOCOL", "ControllerLog", "ControllerNode", "RTCRestartError",
            "static_changes"]
 
+#: Longest wait for the wind-fit worker's answer before it is given up, s.
+FIT_WAIT_S = 1.0
 #: Wind updates the pipeline keeps when the node does not record (one a second: the last 10 s; the status stream carries each).
 FIT_HISTORY_UNRECORDED = 10
 
@@ -104,11 +118,16 @@ class ControllerNode:
         Keep the per-frame :class:`ControllerLog` and every wind update (HIL runs); off for the
         production loop, whose memory must stay flat over a night: it keeps the last
         :data:`FIT_HISTORY_UNRECORDED` wind updates.
+    realtime : bool
+        The devices run on the wall clock (``prex run``): silent lines are also watched on
+        it, a late wind-fit worker holds the lines past the stall timeout and is given up
+        after :data:`FIT_WAIT_S` (see the module docstring). Off for lock-stepped HIL runs,
+        whose plant waits for the controller and answers on its simulated clock.
     """
 
     def __init__(self, config: Config, mode: str, woofer_gain: float, crossover_hz: float, *,
                  pipeline_options: dict | None = None, controller_options: dict | None = None,
-                 context=None, record: bool = True) -> None:
+                 context=None, record: bool = True, realtime: bool = False) -> None:
         import zmq
 
         from drivers.actuators import open_actuator
@@ -125,7 +144,8 @@ class ControllerNode:
             links.telemetry_endpoint, links.static_endpoint, self.names, security=self.security,
             context=self.context, stall_timeout_s=links.stall_timeout_s,
             request_timeout_s=links.request_timeout_s, request_retries=links.request_retries,
-            fringe_endpoint=links.fringe_endpoint, pixel_scale_arcsec=links.rtc_pixel_scale_arcsec)
+            fringe_endpoint=links.fringe_endpoint, pixel_scale_arcsec=links.rtc_pixel_scale_arcsec,
+            max_slope_rad=links.max_slope_rad, max_command=links.max_dm_command)
         self.pipeline = None
         self.actuator = None
         self.publisher = None
@@ -141,6 +161,10 @@ class ControllerNode:
         self.static = static  # what the pipeline was built for: an RTC restart must serve the same
         options = {"fit_history_limit": None if record else FIT_HISTORY_UNRECORDED, **(pipeline_options or {})}
         runner = options.pop("fit_runner", config.controller.wind_fit_runner)
+        if realtime and runner == "process" and "fit_runner_options" not in options:
+            # A worker that does not answer within a second is given up (alarm, inline fits):
+            # --seconds and a Ctrl-C are never held up longer than that.
+            options["fit_runner_options"] = {"timeout_s": FIT_WAIT_S}
         with make_pipeline(config, geometry, fit_runner="inline", **options) as throwaway:  # compile now, not mid-loop
             _warm_up(throwaway, geometry.subap_mask, geometry.n_commands)
         self.pipeline = make_pipeline(config, geometry, fit_runner=runner, **options)
@@ -172,6 +196,16 @@ class ControllerNode:
         self._last_setpoints = np.zeros(len(self.names))
         self._last_pistons = np.zeros(len(self.names))
         self._started = False
+        #: The node's own alarms (the actuator's are ``actuator.alarms``), oldest first.
+        self.alarms: list[str] = []
+        self._worker_lost = False
+        self._realtime = bool(realtime)
+        self._status_wall = {line: time.monotonic() for line in self.actuator.lines}
+        self._status_seen: dict[int, object] = {}
+        self._reports_alone: set[int] = set()  # lines seen sending periodic statuses
+        self._waiting_for_fit = False
+        if hasattr(self.pipeline.fit_runner, "idle"):
+            self.pipeline.fit_runner.idle = self._while_fit_waits
 
     # ------------------------------------------------------------------ start-up
 
@@ -192,6 +226,7 @@ class ControllerNode:
             while time.monotonic() < resend:
                 self.actuator.poll_status(timeout_s=0.01)
                 if self.actuator.in_sync():  # every line echoed the last command: both ways are up
+                    self._status_wall = dict.fromkeys(self.actuator.lines, time.monotonic())
                     return
         raise TimeoutError(f"delay lines {self.actuator.lines} did not answer within {timeout_s} s "
                            f"(links.actuator = {self.config.links.actuator!r})")
@@ -216,10 +251,56 @@ class ControllerNode:
             self.frozen = True
             self.freezes += 1
             self.actuator.hold("telemetry stalled")
-        self.actuator.poll_status(timeout_s=0.0)
+            self.publisher.expedite()  # "frozen" goes out now, not at the next period
+        self._note_statuses(now)
+        if self._realtime:
+            self._watch_actuator(now)
         if self.publisher.due(now):
+            self._check_worker()
             self.publisher.publish(self.status())
         return acted
+
+    def _while_fit_waits(self, waited_s: float) -> None:
+        """Liveness while the frame path waits for the wind-fit worker (a loaded machine, a
+        stopped worker): the status goes on at its rate and, in realtime, past the stall
+        timeout the lines hold (this frame's setpoints come late: nothing is acted on meanwhile)."""
+        now = time.monotonic()
+        self._note_statuses(now)
+        if self._realtime and waited_s > self.config.links.stall_timeout_s and not self._waiting_for_fit:
+            self._waiting_for_fit = True
+            self.freezes += 1
+            self.actuator.hold("waiting for the wind-fit worker")
+        if self.publisher.due(now):
+            self._check_worker()
+            self.publisher.publish(self.status())
+
+    def _note_statuses(self, now: float) -> None:
+        """Drain the actuator's statuses; note when each line last reported, and whether on its own."""
+        for line, status in self.actuator.poll_status(timeout_s=0.0).items():
+            previous = self._status_seen.get(line)
+            if status is not previous:  # a new status came from this line
+                if previous is not None and status.sequence_echo == previous.sequence_echo:
+                    self._reports_alone.add(line)  # no new command echoed: a periodic status
+                self._status_seen[line] = status
+                self._status_wall[line] = now
+
+    def _check_worker(self) -> None:
+        """Raise the alarm once when the wind-fit worker is lost (dead, or given up on)."""
+        runner = self.pipeline.fit_runner
+        if not self._worker_lost and not runner.check_worker():
+            self._worker_lost = True
+            reasons = getattr(runner, "fallback_reasons", [])
+            self.alarms.append(f"wind-fit worker lost ({reasons[-1] if reasons else 'unknown'}): fits run inline")
+
+    def _watch_actuator(self, now: float) -> None:
+        """The safe state for a line silent on the wall clock (the frame clock may stand still)."""
+        if self.actuator.state == "safe":
+            return
+        timeout = self.config.links.actuator_status_timeout_s
+        silent = [line for line, t in self._status_wall.items() if line in self._reports_alone and now - t > timeout]
+        if silent:
+            self.actuator.safe_state(f"line {silent[0]} silent (no status for {timeout:g} s)" if len(silent) == 1
+                                     else f"lines {silent} silent (no status for {timeout:g} s)")
 
     def _receive(self, timeout_s: float):
         """The RTC client's next event; with ``links.busy_poll`` by spinning, not sleeping."""
@@ -238,19 +319,25 @@ class ControllerNode:
             self._started = True
         elif frames.restarted:
             self._on_rtc_restart(frames)
+        if self.frozen:
+            self.publisher.expedite()  # acting again: say so now
         self.frozen = False
         res = np.stack([frames.frames[name].residual_slopes for name in self.names])  # m/m: the RTC client converts
         cmd = np.stack([frames.frames[name].commands for name in self.names])
         index = frames.frame_counter + self._index_offset
         t = index / self.frame_rate_hz
         out = self.pipeline.on_frames(res, cmd, t)
+        self._waiting_for_fit = False
         if self.mode == MODE_PREX_WOOFER:
             sp = self.controller.on_ao_frame(out.pistons, quality=out.quality, wind_state=out.wind_state, now_s=t)
         else:
             sp = self.controller.on_ao_frame(None)
         # The actuator's clock (heartbeats, silent-line timeout) is the frame clock too: a
         # lock-stepped plant's node reports on simulated time, and a telemetry stall (no
-        # frames, lines holding) must not read as a silent actuator.
+        # frames, lines holding) must not read as a silent actuator. After a gap (a stall,
+        # frames lost) the clock jumps: the statuses of the gap count as of now.
+        if self.last_frame_index is not None and index - self.last_frame_index > 1:
+            self.actuator.bridge_clock(t)
         self.actuator.send(sp, now_s=t)
         self.last_counter = frames.frame_counter
         self.last_frame_index = index
@@ -333,17 +420,22 @@ class ControllerNode:
     # ------------------------------------------------------------------ status
 
     def verdict(self) -> str:
-        """``waiting``, ``ok``, ``frozen`` or ``safe`` (with the reason), as in the status message.
+        """``waiting``, ``ok``, ``degraded``, ``frozen`` or ``safe`` (with the reason), as in the status message.
 
-        ``ok`` only once frame sets are acted on: before the first one nothing is controlled.
+        ``ok`` only while frame sets are acted on (none yet: ``waiting``; none for the stall
+        timeout: ``frozen``) and every helper is alive (``degraded`` otherwise).
         """
         if self.actuator.state == "safe":
             reason = self.actuator.alarms[-1] if self.actuator.alarms else "fault"
             return f"safe: {reason}"
         if not self._started:
             return "waiting: no frame set yet"
-        if self.frozen:
+        if self._waiting_for_fit:
+            return "frozen: waiting for the wind-fit worker"
+        if self.frozen or self.rtc.stalled:
             return "frozen: telemetry stalled"
+        if self._worker_lost:
+            return "degraded: wind-fit worker lost, fits inline"
         return "ok"
 
     def status(self) -> dict:
@@ -354,7 +446,7 @@ class ControllerNode:
         """
         counters = {"rtc": self.rtc.counters(), "actuator": self.actuator.counters(),
                     "freezes": self.freezes, "rtc restarts": self.rtc_restarts,
-                    "alarms": list(self.actuator.alarms),
+                    "alarms": list(self.actuator.alarms) + self.alarms,
                     "controller": self.controller.counters, "wind fits": self.wind_fit_counters()}
         return status_message(names=self.names, estimates=self.pipeline.estimates, pistons_m=self._last_pistons,
                               lines=self.actuator.lines, setpoints_m=self._last_setpoints,
@@ -364,7 +456,9 @@ class ControllerNode:
         """Where the wind fits ran, how many, how many fell back inline, the longest wait (s)."""
         pipeline = self.pipeline
         runner = pipeline.fit_runner
-        return {"runner": runner.kind, "fits": pipeline.fit_count, "fallbacks": int(runner.fallbacks),
+        return {"runner": runner.kind, "worker pid": getattr(runner, "worker_pid", None),
+                "worker alive": bool(getattr(runner, "alive", True)),
+                "fits": pipeline.fit_count, "fallbacks": int(runner.fallbacks),
                 "fallback reasons": list(getattr(runner, "fallback_reasons", []))[-3:],
                 "longest wait s": pipeline.longest_fit_wait_s}
 
