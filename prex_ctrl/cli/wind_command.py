@@ -6,13 +6,14 @@ import argparse
 import json
 import math
 import sys
+from typing import TYPE_CHECKING
 
-import numpy as np
+from prex_ctrl.cli import options
 
-from prex_ctrl.estimation.pol import pol_slopes_batch
-from prex_ctrl.estimation.subapertures import wind_fit_inputs
-from prex_ctrl.estimation.wind_fit import WindEstimate, estimate_wind
-from prex_ctrl.runtime.status import json_safe
+if TYPE_CHECKING:  # the estimator (numba, scipy) is imported when a command runs, not for --help
+    import numpy as np
+
+    from prex_ctrl.estimation.wind_fit import WindEstimate
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -27,28 +28,19 @@ def register(commands: argparse._SubParsersAction) -> None:
         ),
     )
     parser.add_argument("file", help="telemetry file (.npz or AOT FITS) or ESO loop-data folder")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument(
-        "--start-s", type=float, default=0.0, help="start of the analysed data, s (default 0)"
-    )
-    parser.add_argument(
-        "--duration-s", type=float, default=None,
-        help="length of the analysed data, s (default: to the end)",
-    )
-    parser.add_argument(
-        "--on-grid", action="store_true",
-        help="locate the subapertures at their grid positions (the paper's method), not at the centroids "
-             "of their lit parts: CIAO's partly lit edge subapertures then bias the speed by ~+1.3 %%",
-    )
-    parser.add_argument("--write-aot", metavar="OUTDIR", default=None,
-                        help="also write the telemetry as AOT FITS with the wind as AtmosphericParameters")
-    parser.add_argument("--sky-rotation-deg", type=float, default=0.0,
-                        help="WFS +x axis to North through East, deg, for the AOT directions (default 0)")
+    options.add_json(parser)
+    options.add_quiet(parser)
+    options.add_window(parser)
+    options.add_subaperture_flags(parser, layers=False)
+    options.add_write_aot(parser, "the wind")
+    options.add_sky_rotation(parser, "the AOT directions")
     parser.set_defaults(run=run)
 
 
 def pol_slopes_of(record) -> np.ndarray:
     """POL slopes of a telemetry record (given, or rebuilt from the loop data)."""
+    from prex_ctrl.estimation.pol import pol_slopes_batch
+
     if record.pol_slopes is not None:
         return record.pol_slopes
     return pol_slopes_batch(
@@ -57,15 +49,20 @@ def pol_slopes_of(record) -> np.ndarray:
     )
 
 
-def wind_json(estimate: WindEstimate, file: str) -> str:
-    """The ``--json`` object (the contract keys of docs/conventions.md first)."""
-    payload = {"file": file, **estimate.to_dict()}
+def wind_json(estimate: WindEstimate, file: str, reason: str | None = None) -> str:
+    """The ``--json`` object (the contract keys of docs/conventions.md first, then ``reason``:
+    why the quality is not "ok", None when it is)."""
+    from prex_ctrl.runtime.status import json_safe
+
+    payload = {"file": file, **estimate.to_dict(), "reason": reason}
     return json.dumps(json_safe(payload), indent=2)
 
 
-def format_table(estimate: WindEstimate, file: str) -> str:
-    """Human-readable summary."""
+def format_table(estimate: WindEstimate, file: str, reason: str | None = None) -> str:
+    """Human-readable summary (with the reason of a quality other than "ok")."""
     lines = [f"{file}: quality {estimate.quality}"]
+    if reason:
+        lines.append(f"  reason: {reason}")
     if math.isfinite(estimate.speed_m_s):
         lines.append(
             f"  wind {estimate.speed_m_s:.2f} +- {estimate.speed_err_m_s:.2f} m/s "
@@ -82,22 +79,29 @@ def format_table(estimate: WindEstimate, file: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from drivers.files.reader import read_telemetry_source
+    from prex_ctrl.cli.data_checks import telemetry_problems, verdict_reason
+    from prex_ctrl.estimation.subapertures import wind_fit_inputs
+    from prex_ctrl.estimation.wind_fit import estimate_wind
 
+    options.prepare_report_dir(args.write_aot, "--write-aot")
     source = read_telemetry_source(args.file)
     record = source.record
     pol = pol_slopes_of(record)
-    first = int(round(args.start_s * record.frame_rate_hz))
-    if not 0 <= first < pol.shape[0]:
-        raise ValueError(f"--start-s {args.start_s}: outside the {pol.shape[0] / record.frame_rate_hz:.3g} s recorded")
-    last = pol.shape[0] if args.duration_s is None else first + int(round(args.duration_s * record.frame_rate_hz))
+    window = options.data_window(pol.shape[0], record.frame_rate_hz, args.start_s, args.duration_s)
+    problems = telemetry_problems(record, window, pol)
     geometry = wind_fit_inputs(record.subap_mask, record.telescope_diameter_m, record.central_obstruction_m,
                                on_grid=args.on_grid)
-    estimate = estimate_wind(
-        pol[first:last], record.subap_mask, record.frame_rate_hz, record.subap_pitch_m, **geometry,
-    )
-    print(wind_json(estimate, args.file) if args.json else format_table(estimate, args.file))
+    try:
+        estimate = estimate_wind(
+            pol[window], record.subap_mask, record.frame_rate_hz, record.subap_pitch_m, **geometry,
+        )
+    except ValueError as exc:  # too few frames for any offset: say why in the data's terms
+        raise ValueError(f"{args.file}: {'; '.join(problems) or exc}") from None
+    reason = verdict_reason(estimate.quality, problems)
+    print(wind_json(estimate, args.file, reason) if args.json else format_table(estimate, args.file, reason))
     if args.write_aot:
         from prex_ctrl.reporting.aot_estimates import write_estimate_aot
         out = write_estimate_aot(source, estimate, args.write_aot, args.sky_rotation_deg)
-        print(f"AOT with the estimate: {out}", file=sys.stderr)
+        if not args.quiet:
+            print(f"AOT with the estimate: {out}", file=sys.stderr)
     return 0
