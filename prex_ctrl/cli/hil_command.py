@@ -15,9 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from hil_sim.config import load_plant_config
+from prex_ctrl.cli import options
 from prex_ctrl.control.modes import MODE_OPEN
 
 #: How plant and controller meet (``--links``).
@@ -44,17 +42,18 @@ def register(commands: argparse._SubParsersAction) -> None:
         ),
     )
     parser.add_argument("--config", help="preset name or TOML file (default: bright and faint vlti_gravity)")
-    parser.add_argument("--seconds", type=float, default=15.0, help="simulated seconds per mode (default 15)")
+    parser.add_argument("--seconds", type=options.at_least(5.0, "s", "the wind needs 2 s, the fade-in 0.5 s"),
+                        default=15.0, help="simulated seconds per mode (default 15, at least 5)")
     parser.add_argument("--seed", type=int, default=None, help="overrides simulation.seed")
-    parser.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
+    options.add_json(parser, "one JSON object")
+    options.add_quiet(parser)
     parser.add_argument("--links", choices=LINKS, default="ipc",
                         help="how plant and controller meet: ipc (default; separate processes over ZeroMQ ipc), "
                              "tcp (loopback TCP with CURVE), in-process (one process, no sockets)")
     parser.add_argument("--actuator", choices=("zmq", "can"), default="zmq",
                         help="delay-line link with --links ipc/tcp: zmq (default) or can (python-can bus "
                              "between the processes)")
-    parser.add_argument("--report", metavar="DIR", default=None,
-                        help="write figures, a summary JSON and the open-loop telemetry (for prex replay) to DIR")
+    options.add_report(parser, "figures, a summary JSON and the open-loop telemetry (for prex replay)")
     parser.set_defaults(run=run)
 
 
@@ -69,25 +68,30 @@ def _progress(label: str, seconds: float):
 
 
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from prex_ctrl.hil.in_process import compare_modes, format_table
 
-    if args.seconds < 5.0:
-        raise ValueError(f"--seconds {args.seconds}: at least 5 s (the wind needs 2 s, the fade-in 0.5 s)")
     settings = {args.config: args.config} if args.config else SETTINGS
+    # Every setting's config and the report folder are checked before the first simulation.
+    report_dir = options.prepare_report_dir(args.report)
+    configs_of = {label: options.load_config_with_flags(source, {"--seconds": ("simulation.duration_s", args.seconds)})
+                  for label, source in settings.items()}
     summary = {}
     report: dict[str, list] = {}
     configs: dict[str, object] = {}
     for label, source in settings.items():
-        config = load_plant_config(source, overrides={"simulation.duration_s": args.seconds})
+        config = configs_of[label]
         record_dir = None
-        if args.report:
-            record_dir = Path(args.report) / _slug(label) / "telemetry"
+        if report_dir is not None:
+            record_dir = report_dir / _slug(label) / "telemetry"
         runner = _runner(args.links, args.actuator, record_dir)
-        results = compare_modes(config, args.seconds, seed=args.seed, progress=_progress(label, args.seconds),
-                                runner=runner)
+        results = compare_modes(config, args.seconds, seed=args.seed,
+                                progress=None if args.quiet else _progress(label, args.seconds), runner=runner)
         report[_slug(label)] = results
         configs[_slug(label)] = config
-        print(file=sys.stderr)
+        if not args.quiet:
+            print(file=sys.stderr)
         summary[label] = {
             "config": config.name,
             "baselines": list(results[0].baselines),
@@ -102,9 +106,9 @@ def run(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"\n{label} ({config.name}), residual OPD per baseline:")
             print(format_table(results))
-    if args.report:
+    if report_dir is not None:
         from prex_ctrl.reporting.hil_report import write_hil_report
-        path = write_hil_report(args.report, report, configs=configs)
+        path = write_hil_report(report_dir, report, configs=configs)
         if not args.json:
             print(f"\nreport: {path}")
     if args.json:

@@ -16,21 +16,16 @@ import argparse
 import json
 import math
 import sys
+from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
+from prex_ctrl.cli import options
 
-from prex_ctrl.estimation.site_wind import site_comparison
-from prex_ctrl.cli.wind_command import pol_slopes_of
-from prex_ctrl.runtime.status import json_safe
-from prex_ctrl.estimation.covariance import covariance_maps
-from prex_ctrl.estimation.layers import (
-    LayerReport,
-    classify_wind,
-    default_layer_lags,
-    detect_layers,
-)
-from prex_ctrl.estimation.subapertures import fully_illuminated_mask, wind_fit_inputs
-from prex_ctrl.estimation.wind_fit import WindEstimate, choose_binning, estimate_wind
+if TYPE_CHECKING:  # the estimator (numba, scipy) is imported when the command runs, not for --help
+    import numpy as np
+
+    from prex_ctrl.estimation.layers import LayerReport
+    from prex_ctrl.estimation.wind_fit import WindEstimate
 
 __all__ = ["analyse_layers", "format_table", "layers_dict", "register", "run"]
 
@@ -55,26 +50,30 @@ def register(commands: argparse._SubParsersAction) -> None:
         ),
         epilog=(
             "examples:\n"
-            "  prex layers run_U1.npz --figure layers_U1.png\n"
+            "  prex layers run_U1.npz --report layers_U1\n"
             "  prex layers run_U1_aot.fits --json\n"
             "  prex layers CIAO_2018-06-27T03-00 --sky-rotation-deg 90   (an ESO loop-data folder)\n"
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("file", help="telemetry file (.npz or AOT FITS) or ESO loop-data folder")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--figure", metavar="PATH", help="write the covariance-map montage to this .png")
-    parser.add_argument("--all-subapertures", action="store_true",
-                        help="use the partly illuminated edge subapertures too")
-    parser.add_argument("--maps", type=int, default=12, help="maps in the montage (default 12, at least 2)")
-    parser.add_argument("--write-aot", metavar="OUTDIR", default=None,
-                        help="also write the telemetry as AOT FITS with the layers as AtmosphericParameters")
-    parser.add_argument("--sky-rotation-deg", type=float, default=0.0,
-                        help="WFS +x axis to North through East, deg, for the site comparison (default 0)")
+    options.add_json(parser)
+    options.add_quiet(parser)
+    options.add_report(parser, "the covariance-map montage (layers.png) and layers.json")
+    parser.add_argument("--figure", metavar="PATH",
+                        help="write the montage to this .png instead (older spelling; --report DIR is the same "
+                             "for every command)")
+    options.add_window(parser)
+    options.add_subaperture_flags(parser, layers=True)
+    parser.add_argument("--maps", type=options.int_at_least(2), default=12,
+                        help="maps in the montage (default 12, at least 2)")
+    options.add_write_aot(parser, "the layers")
+    options.add_sky_rotation(parser, "the site comparison")
     parser.set_defaults(run=run)
 
 
-def analyse_layers(record, all_subapertures: bool = False) -> tuple[LayerReport, WindEstimate, np.ndarray, np.ndarray]:
+def analyse_layers(record, all_subapertures: bool = False, *, window: slice = slice(None),
+                   on_grid: bool = False) -> tuple[LayerReport, WindEstimate, np.ndarray, np.ndarray]:
     """Layers, the classified wind estimate and the maps of one telemetry record.
 
     Parameters
@@ -84,6 +83,10 @@ def analyse_layers(record, all_subapertures: bool = False) -> tuple[LayerReport,
     all_subapertures : bool
         Track the layers with the partly illuminated subapertures too (default: the fully lit
         ones only).
+    window : slice
+        The frames analysed (``--start-s`` / ``--duration-s``; default all).
+    on_grid : bool
+        Wind fit with the subapertures at their grid positions (``--on-grid``).
 
     Returns
     -------
@@ -97,7 +100,15 @@ def analyse_layers(record, all_subapertures: bool = False) -> tuple[LayerReport,
     lags : ndarray of int
         Offsets of the maps, frames (0 first).
     """
-    all_pol = pol = pol_slopes_of(record)
+    import numpy as np
+
+    from prex_ctrl.cli.wind_command import pol_slopes_of
+    from prex_ctrl.estimation.covariance import covariance_maps
+    from prex_ctrl.estimation.layers import classify_wind, default_layer_lags, detect_layers
+    from prex_ctrl.estimation.subapertures import fully_illuminated_mask, wind_fit_inputs
+    from prex_ctrl.estimation.wind_fit import choose_binning, estimate_wind
+
+    all_pol = pol = pol_slopes_of(record)[window]
     mask = record.subap_mask
     if not all_subapertures:
         diameter = record.telescope_diameter_m
@@ -113,7 +124,7 @@ def analyse_layers(record, all_subapertures: bool = False) -> tuple[LayerReport,
     maps = covariance_maps(pol, mask, lags, binning=binning, dtype=np.float32)
     # One P-REx wind for prex wind, survey and layers (and so one comparison with the site).
     geometry = wind_fit_inputs(record.subap_mask, record.telescope_diameter_m or None,
-                               record.central_obstruction_m)
+                               record.central_obstruction_m, on_grid=on_grid)
     estimate = classify_wind(estimate_wind(all_pol, record.subap_mask, rate, pitch, **geometry), report)
     return report, estimate, maps, lags
 
@@ -130,12 +141,17 @@ def verdict(report: LayerReport, estimate: WindEstimate) -> str:
 
 
 def layers_dict(report: LayerReport, estimate: WindEstimate, file: str, figure: str | None = None,
-                site: dict | None = None) -> dict:
-    """The ``--json`` object: verdict, layers (strongest first), static layer, triage numbers, per-offset peaks.
+                site: dict | None = None, reason: str | None = None) -> dict:
+    """The ``--json`` object: verdict, its reason, layers (strongest first), static layer, triage
+    numbers, per-offset peaks.
+
+    ``reason`` says why no layer was tracked when the data explain it (None otherwise).
 
     ``site`` is :func:`site_comparison`'s dict; its keys are added at the top level (None
     values without one), named as in ``prex survey``'s rows.
     """
+    from prex_ctrl.runtime.status import json_safe
+
     if site is None:
         site = {"site_speed_m_s": None, "site_from_deg": None, "sky_rotation_deg": None,
                 "speed_minus_site_m_s": None, "direction_minus_site_deg": None}
@@ -144,6 +160,7 @@ def layers_dict(report: LayerReport, estimate: WindEstimate, file: str, figure: 
         "verdict": verdict(report, estimate),
         "classification": report.classification,
         "quality": estimate.quality,
+        "reason": reason,
         "layers": report.layers,
         "static_layer": report.static_layer,
         "dominant_share": report.dominant_share,
@@ -157,9 +174,13 @@ def layers_dict(report: LayerReport, estimate: WindEstimate, file: str, figure: 
     })
 
 
-def format_table(report: LayerReport, estimate: WindEstimate, file: str, site: dict | None = None) -> str:
-    """The layer table and the verdict; with ``site`` (:func:`site_comparison`) the site-monitor line."""
+def format_table(report: LayerReport, estimate: WindEstimate, file: str, site: dict | None = None,
+                 reason: str | None = None) -> str:
+    """The layer table and the verdict (and its reason); with ``site`` (:func:`site_comparison`)
+    the site-monitor line."""
     lines = [f"{file}: {verdict(report, estimate)} (wind fit quality: {estimate.quality})"]
+    if reason:
+        lines.append(f"  reason: {reason}")
     if report.layers:
         lines.append(f"  {'layer':<6}{'speed m/s':>14}{'direction deg':>16}{'strength':>10}{'relative':>10}{'offsets':>9}")
         for k, layer in enumerate(report.layers):
@@ -197,33 +218,52 @@ def run(args: argparse.Namespace) -> int:
     import warnings
 
     from drivers.files.reader import read_telemetry_source
+    from prex_ctrl.cli.data_checks import telemetry_problems, verdict_reason
+    from prex_ctrl.cli.wind_command import pol_slopes_of
+    from prex_ctrl.estimation.site_wind import site_comparison
 
-    if args.maps < 2:
-        raise ValueError(f"--maps {args.maps}: at least 2")
     if args.figure and not args.figure.lower().endswith(".png"):  # before minutes of work, not after
         raise ValueError(f"--figure {args.figure}: expected a .png file")
-    if not math.isfinite(args.sky_rotation_deg):
-        raise ValueError(f"--sky-rotation-deg: expected a number, got {args.sky_rotation_deg}")
+    if args.figure and args.report:
+        raise ValueError("--figure and --report: give one (--report DIR writes DIR/layers.png)")
+    report_dir = options.prepare_report_dir(args.report)
+    options.prepare_report_dir(args.write_aot, "--write-aot")
+    if args.figure:
+        options.prepare_report_dir(str(Path(args.figure).parent), "--figure")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # aotpy's translation notes, as in prex survey
         source = read_telemetry_source(args.file)
-    print("prex layers: covariance maps and layer tracking ...", file=sys.stderr, flush=True)
-    report, estimate, maps, lags = analyse_layers(source.record, args.all_subapertures)
+    record = source.record
+    window = options.data_window(record.n_frames, record.frame_rate_hz, args.start_s, args.duration_s)
+    problems = telemetry_problems(record, window, pol_slopes_of(record))
+    if not args.quiet:
+        print("prex layers: covariance maps and layer tracking ...", file=sys.stderr, flush=True)
+    try:
+        report, estimate, maps, lags = analyse_layers(record, args.all_subapertures, window=window,
+                                                      on_grid=args.on_grid)
+    except ValueError as exc:  # too few frames for any offset: say why in the data's terms
+        raise ValueError(f"{args.file}: {'; '.join(problems) or exc}") from None
+    reason = verdict_reason(estimate.quality, problems) if report.classification == "none" else None
     site = site_comparison(estimate, source.site_wind_speed_m_s, source.site_wind_from_deg,
                            args.sky_rotation_deg)
+    figure_path = report_dir / "layers.png" if report_dir is not None else args.figure
     figure = None
-    if args.figure:
+    if figure_path:
         from prex_ctrl.reporting.layer_plots import plot_layer_montage
 
-        figure = str(plot_layer_montage(maps, lags, report, args.figure, title=args.file, max_maps=args.maps))
+        figure = str(plot_layer_montage(maps, lags, report, figure_path, title=args.file, max_maps=args.maps))
     if args.write_aot:
         from prex_ctrl.reporting.aot_estimates import write_estimate_aot
         out = write_estimate_aot(source, estimate, args.write_aot, args.sky_rotation_deg)
-        print(f"AOT with the layers: {out}", file=sys.stderr)
+        if not args.quiet:
+            print(f"AOT with the layers: {out}", file=sys.stderr)
+    payload = layers_dict(report, estimate, args.file, figure, site, reason)
+    if report_dir is not None:
+        (report_dir / "layers.json").write_text(json.dumps(payload, indent=2))
     if args.json:
-        print(json.dumps(layers_dict(report, estimate, args.file, figure, site), indent=2))
+        print(json.dumps(payload, indent=2))
     else:
-        print(format_table(report, estimate, args.file, site))
+        print(format_table(report, estimate, args.file, site, reason))
         if figure:
             print(f"figure: {figure}")
     return 0

@@ -1,4 +1,9 @@
-"""``prex``: entry point and sub-command dispatch."""
+"""``prex``: entry point and sub-command dispatch.
+
+Building the parser imports only the command modules' ``register`` side (argparse and the
+standard library): ``prex --help`` and ``prex --version`` load no numba, scipy or matplotlib;
+each command imports its numerical code when it runs.
+"""
 
 from __future__ import annotations
 
@@ -26,10 +31,13 @@ examples:
   prex wind run_U1.npz            wind of the dominant layer, as a table
   prex wind run_U1_aot.fits --json   the same as one JSON object
   prex run --config site.toml     the production loop on the [links] endpoints of site.toml
-  prex layers run_U1.npz --figure layers.png   covariance-map montage, layer table, verdict
+  prex layers run_U1.npz --report layers   covariance-map montage, layer table, verdict
   prex replay run_U1.npz run_U2.npz --report figs   P-REx offline vs the FT and the truth
   prex tune --config fringe_tracker_faint --report tuning   woofer gain and P-REx crossover
-  prex survey nights/ --csv survey.csv   wind, layers, usable? for every file and ESO folder
+  prex survey nights/ --report survey   wind, layers, usable? for every file and ESO folder
+
+the same flags everywhere: --report DIR (all files written), --json (one JSON object on
+stdout), --quiet (no progress on stderr), --start-s/--duration-s (the window of the data)
 """
 
 

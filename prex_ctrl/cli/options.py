@@ -23,7 +23,7 @@ from pathlib import Path
 
 __all__ = [
     "add_json", "add_quiet", "add_report", "add_sky_rotation", "add_subaperture_flags", "add_window",
-    "add_write_aot", "at_least", "data_window",
+    "add_write_aot", "at_least", "data_window", "load_config_with_flags", "window_record",
     "finite_float", "int_at_least", "non_negative_float", "positive_float", "prepare_report_dir",
 ]
 
@@ -170,6 +170,60 @@ def data_window(n_frames: int, rate_hz: float, start_s: float = 0.0,
     if last <= first:
         raise ValueError(f"--duration-s {duration_s:g}: shorter than one frame ({1 / rate_hz:.3g} s)")
     return slice(first, last)
+
+
+def load_config_with_flags(source: str | None, flags: dict[str, tuple[str, object]]):
+    """The plant configuration of ``source`` with command-line values laid over it.
+
+    Parameters
+    ----------
+    source : str or None
+        Preset name or TOML file (None: the packaged default).
+    flags : dict
+        ``{"--seconds": ("simulation.duration_s", 10.0), ...}``: per flag given, the dotted key
+        it overrides and its value.
+
+    The file is first validated as written, so that a bad value in it (say ``duration_s = -5``)
+    is an error naming its key rather than silently replaced by the flag's; an error of an
+    overridden key then names the flag that set it.
+
+    Raises
+    ------
+    ConfigError
+    """
+    from hil_sim.config import load_plant_config
+    from prex_ctrl.config import ConfigError
+
+    load_plant_config(source)
+    try:
+        return load_plant_config(source, overrides={key: value for key, value in flags.values()})
+    except ConfigError as exc:
+        for flag, (key, value) in flags.items():
+            if f"{key}:" in str(exc):
+                raise ConfigError(f"{flag} {value}: {exc}") from None
+        raise
+
+
+#: Per-frame arrays of a :class:`drivers.files.record.TelemetryRecord` (first axis: frames).
+_PER_FRAME = ("residual_slopes", "dm_commands", "pol_slopes", "frame_counter", "timestamp_s", "true_piston_m")
+
+
+def window_record(record, window: slice):
+    """The record cut to the frames of ``window`` (:func:`data_window`); the fringe-tracker
+    samples are cut to the same span of time."""
+    import dataclasses
+
+    if window == slice(0, record.n_frames):
+        return record
+    cut = {name: getattr(record, name)[window] for name in _PER_FRAME if getattr(record, name) is not None}
+    if record.ft_time_s is not None and record.ft_opd_m is not None:
+        if record.timestamp_s is not None:
+            t_first, t_last = record.timestamp_s[window][[0, -1]]
+        else:
+            t_first, t_last = window.start / record.frame_rate_hz, (window.stop - 1) / record.frame_rate_hz
+        keep = (record.ft_time_s >= t_first) & (record.ft_time_s <= t_last)
+        cut.update(ft_time_s=record.ft_time_s[keep], ft_opd_m=record.ft_opd_m[keep])
+    return dataclasses.replace(record, **cut)
 
 
 def prepare_report_dir(path: str | None, flag: str = "--report") -> Path | None:

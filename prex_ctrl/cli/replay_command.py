@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from prex_ctrl.cli import options
 from prex_ctrl.runtime.status import json_safe
 
 __all__ = ["ReplayResult", "compare_replay", "check_matching", "register", "replay", "run"]
@@ -118,13 +119,14 @@ def register(commands: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("files", nargs="+", metavar="FILE",
                         help="telemetry files, one per telescope (the first is the FT reference)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--report", metavar="DIR",
-                        help="write the figures (PNG) and replay.json into DIR")
-    parser.add_argument("--start-s", type=float, default=None,
-                        help="start of the statistics, s from the first frame "
+    options.add_json(parser)
+    options.add_quiet(parser)
+    options.add_report(parser, "the figures (PNG) and replay.json")
+    options.add_window(parser)
+    parser.add_argument("--stats-start-s", type=options.non_negative_float, default=None,
+                        help="start of the statistics, s from the start of the analysed data "
                              "(default: wind window + one fit interval + fit delay + 0.5 s fade, 3.6 s)")
-    parser.add_argument("--fit-delay-s", type=float, default=None,
+    parser.add_argument("--fit-delay-s", type=options.non_negative_float, default=None,
                         help="delay from the end of a wind window to the use of its fit, s, as "
                              "controller.wind_fit_delay_s of the recorded run (default 0.1)")
     parser.set_defaults(run=run)
@@ -259,7 +261,12 @@ def replay(
     default_start = (window + pipelines[0].every_frames + pipelines[0].fit_delay_frames) / rate + FADE_S
     start = default_start if start_s is None else float(start_s)
     if not 0.0 <= start < time_s[-1]:
-        raise ValueError(f"--start-s {start:g}: outside the {time_s[-1]:.3g} s recorded")
+        if start_s is None:
+            raise ValueError(f"{files[0]}: the {time_s[-1]:.3g} s analysed end before the statistics start "
+                             f"at {start:.3g} s (wind window, one fit interval, the fit delay and the "
+                             f"{FADE_S:g} s fade-in); give more data or --stats-start-s")
+        raise ValueError(f"--stats-start-s {start:g}: outside the {time_s[-1]:.3g} s analysed "
+                         f"(allowed [0, {time_s[-1]:.3g}) s)")
     true_wind = None
     if first.layer_wind_speeds_m_s is not None and first.layer_weights is not None:
         k = int(np.argmax(first.layer_weights))
@@ -353,7 +360,7 @@ def replay_dict(result: ReplayResult, comparisons: dict, figures: Sequence[Path]
         "baselines": result.baselines,
         "frame_rate_hz": result.frame_rate_hz,
         "n_frames": int(result.time_s.size),
-        "start_s": result.start_s,
+        "start_s": result.start_s,  # the statistics start (--stats-start-s), s
         "wind_fits": wind_fits_dict(result),
         "comparisons": {ref: comp.to_dict() for ref, comp in comparisons.items()},
         "figures": [str(p) for p in figures],
@@ -394,16 +401,22 @@ def run(args: argparse.Namespace) -> int:
 
     if len(set(args.files)) != len(args.files):
         raise ValueError(f"FILE: a file is given twice: {' '.join(args.files)}")
-    records = [read_telemetry(f) for f in args.files]
-    options = {} if args.fit_delay_s is None else {"fit_delay_s": args.fit_delay_s}
-    result = replay(records, args.files, start_s=args.start_s, pipeline_options=options,
-                    progress=_progress("replay"))
-    print(file=sys.stderr)
+    report_dir = options.prepare_report_dir(args.report)
+    records = []
+    for f in args.files:
+        record = read_telemetry(f)
+        window = options.data_window(record.n_frames, record.frame_rate_hz, args.start_s, args.duration_s)
+        records.append(options.window_record(record, window))
+    settings = {} if args.fit_delay_s is None else {"fit_delay_s": args.fit_delay_s}
+    result = replay(records, args.files, start_s=args.stats_start_s, pipeline_options=settings,
+                    progress=None if args.quiet else _progress("replay"))
+    if not args.quiet:
+        print(file=sys.stderr)
     comparisons = compare_replay(result)
     figures: list[Path] = []
-    if args.report:
-        figures = write_figures(result, comparisons, args.report)
-        (Path(args.report) / "replay.json").write_text(json.dumps(replay_dict(result, comparisons, figures), indent=2))
+    if report_dir is not None:
+        figures = write_figures(result, comparisons, report_dir)
+        (report_dir / "replay.json").write_text(json.dumps(replay_dict(result, comparisons, figures), indent=2))
     if args.json:
         print(json.dumps(replay_dict(result, comparisons, figures), indent=2))
     else:

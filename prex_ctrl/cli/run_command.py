@@ -8,7 +8,7 @@ import signal
 import sys
 import time
 
-from hil_sim.config import load_plant_config
+from prex_ctrl.cli import options
 from prex_ctrl.control.modes import CONTROLLER_MODES
 
 
@@ -31,10 +31,12 @@ def register(commands: argparse._SubParsersAction) -> None:
         ),
     )
     parser.add_argument("--config", required=True, help="preset name or TOML file with [links] and [controller]")
-    parser.add_argument("--seconds", type=float, default=None, help="stop after this many seconds (default: run until Ctrl-C)")
+    parser.add_argument("--seconds", type=options.positive_float, default=None,
+                        help="stop after this many seconds (default: run until Ctrl-C)")
     parser.add_argument("--mode", choices=CONTROLLER_MODES, default=None,
                         help="overrides controller.mode")
-    parser.add_argument("--json", action="store_true", help="print the final status as one JSON object")
+    options.add_json(parser, "the final status as one JSON object")
+    options.add_quiet(parser)
     parser.set_defaults(run=run)
 
 
@@ -50,12 +52,10 @@ def run(args: argparse.Namespace) -> int:
     from prex_ctrl.runtime.node import ControllerNode
     from prex_ctrl.runtime.status import json_safe
 
-    overrides = {} if args.mode is None else {"controller.mode": args.mode}
+    flags = {} if args.mode is None else {"--mode": ("controller.mode", args.mode)}
     # The node reads the controller's sections only; the whole file is checked all the same, so
     # that a misspelt section anywhere is an error here too, not a silent default.
-    config = load_plant_config(args.config, overrides=overrides)
-    if args.seconds is not None and not args.seconds > 0:
-        raise ValueError(f"--seconds {args.seconds}: must be positive")
+    config = options.load_config_with_flags(args.config, flags)
     ctl = config.controller
     stop = {"now": False}
 
@@ -66,8 +66,9 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, interrupt)
     try:
         with ControllerNode(config, ctl.mode, ctl.woofer_gain, ctl.crossover_hz, record=False) as node:
-            print(f"prex run: {config.name}, mode {ctl.mode}, telemetry {config.links.telemetry_endpoint}, "
-                  f"actuator {config.links.actuator}", file=sys.stderr)
+            if not args.quiet:
+                print(f"prex run: {config.name}, mode {ctl.mode}, telemetry {config.links.telemetry_endpoint}, "
+                      f"actuator {config.links.actuator}", file=sys.stderr)
             node.wait_ready(timeout_s=config.links.request_timeout_s * config.links.request_retries + 5.0)
             start = time.monotonic()
             next_line = start + 1.0
@@ -75,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
                 node.run(duration_s=0.2)
                 now = time.monotonic()
                 if now >= next_line:
-                    print(_summary(json_safe(node.status())), file=sys.stderr, flush=True)
+                    if not args.quiet:
+                        print(_summary(json_safe(node.status())), file=sys.stderr, flush=True)
                     next_line = now + 1.0
                 if args.seconds is not None and now - start >= args.seconds:
                     break

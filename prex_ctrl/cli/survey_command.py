@@ -25,10 +25,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from prex_ctrl.reporting.aot_estimates import write_estimate_aot
-from prex_ctrl.estimation.site_wind import site_comparison
-from prex_ctrl.cli.wind_command import pol_slopes_of
-from prex_ctrl.runtime.status import json_safe
+from prex_ctrl.cli import options as flags
 
 #: Columns of the CSV, in order.
 COLUMNS = (
@@ -54,6 +51,9 @@ class SurveyOptions:
         The analysed block, s from the start (None: to the end).
     on_grid : bool
         Locate the subapertures at their grid positions, not at their lit-area centroids.
+    all_subapertures : bool
+        Track the layers with the partly lit edge subapertures too (as ``prex layers``;
+        default the fully lit ones).
     sky_rotation_deg : float
         WFS +x to North-through-East, deg, for the direction comparison with the site monitor.
     aot_out : str or None
@@ -63,6 +63,7 @@ class SurveyOptions:
     start_s: float = 0.0
     duration_s: float | None = None
     on_grid: bool = False
+    all_subapertures: bool = False
     sky_rotation_deg: float = 0.0
     aot_out: str | None = None
 
@@ -104,27 +105,23 @@ def register(commands: argparse._SubParsersAction) -> None:
             "  prex survey nights --scheduler tcp://10.0.0.5:8786 --write-aot estimates/\n"
         ),
     )
-    parser.add_argument("directory", metavar="DIR", help="folder searched recursively for telemetry")
-    parser.add_argument("--csv", metavar="FILE", help="write the CSV here instead of stdout")
-    parser.add_argument("--json", action="store_true", help="print one JSON object {rows, summary}")
-    parser.add_argument("--jobs", type=int, default=None,
+    parser.add_argument("directory", metavar="FOLDER", help="folder searched recursively for telemetry")
+    flags.add_json(parser, "one JSON object {rows, summary, options}")
+    flags.add_quiet(parser)
+    flags.add_report(parser, "survey.csv and survey.json (rows, summary, options)")
+    parser.add_argument("--csv", metavar="FILE",
+                        help="write the CSV to FILE instead of stdout (older spelling; --report DIR is the "
+                             "same for every command)")
+    parser.add_argument("--jobs", type=flags.int_at_least(1), default=None,
                         help="local worker processes (default: the CPU count, at most the sources)")
     parser.add_argument("--scheduler", metavar="ADDRESS",
                         help="run on the Dask distributed cluster at ADDRESS (e.g. tcp://host:8786)")
-    parser.add_argument("--scheduler-timeout-s", type=float, default=10.0,
+    parser.add_argument("--scheduler-timeout-s", type=flags.positive_float, default=10.0,
                         help="how long to try to reach the scheduler, s (default 10)")
-    parser.add_argument("--start-s", type=float, default=0.0,
-                        help="start of the analysed data, s (default 0)")
-    parser.add_argument("--duration-s", type=float, default=None,
-                        help="length of the analysed data, s (default: to the end)")
-    parser.add_argument("--on-grid", action="store_true",
-                        help="locate the subapertures at their grid positions (the paper's method), not at "
-                             "the centroids of their lit parts (~+1.3 %% speed bias for CIAO)")
-    parser.add_argument("--sky-rotation-deg", type=float, default=0.0,
-                        help="WFS +x axis to North through East, deg, for the site comparison (default 0)")
-    parser.add_argument("--write-aot", metavar="OUTDIR",
-                        help="write each source as AOT FITS with P-REx's estimates as AtmosphericParameters")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    flags.add_window(parser)
+    flags.add_subaperture_flags(parser, layers=True)
+    flags.add_sky_rotation(parser, "the site comparison")
+    flags.add_write_aot(parser, "P-REx's estimates")
     parser.set_defaults(run=run)
 
 
@@ -163,9 +160,15 @@ def survey_source(path: str, options: SurveyOptions = SurveyOptions()) -> dict[s
     import warnings
 
     from drivers.files.reader import read_telemetry_source
+    import numpy as np
+
+    from prex_ctrl.cli.data_checks import telemetry_problems, verdict_reason
+    from prex_ctrl.cli.wind_command import pol_slopes_of
     from prex_ctrl.estimation.layers import classify_wind, detect_layers
-    from prex_ctrl.estimation.subapertures import wind_fit_inputs
+    from prex_ctrl.estimation.site_wind import site_comparison
+    from prex_ctrl.estimation.subapertures import fully_illuminated_mask, wind_fit_inputs
     from prex_ctrl.estimation.wind_fit import estimate_wind
+    from prex_ctrl.reporting.aot_estimates import write_estimate_aot
 
     row: dict[str, Any] = {key: None for key in COLUMNS}
     row.update(path=path, usable=False)
@@ -178,23 +181,30 @@ def survey_source(path: str, options: SurveyOptions = SurveyOptions()) -> dict[s
                    frame_rate_hz=record.frame_rate_hz, site_speed_m_s=source.site_wind_speed_m_s,
                    site_from_deg=source.site_wind_from_deg)
         pol = pol_slopes_of(record)
-        first = int(round(options.start_s * record.frame_rate_hz))
-        if first >= pol.shape[0]:
-            raise ValueError(f"--start-s {options.start_s}: outside the "
-                             f"{pol.shape[0] / record.frame_rate_hz:.3g} s recorded")
-        last = pol.shape[0] if options.duration_s is None else \
-            first + int(round(options.duration_s * record.frame_rate_hz))
-        block = pol[first:last]
+        window = flags.data_window(pol.shape[0], record.frame_rate_hz, options.start_s, options.duration_s)
+        problems = telemetry_problems(record, window, pol)
+        block = pol[window]
         geometry = wind_fit_inputs(record.subap_mask, record.telescope_diameter_m or None,
                                    record.central_obstruction_m, on_grid=options.on_grid)
-        estimate = estimate_wind(block, record.subap_mask, record.frame_rate_hz,
-                                 record.subap_pitch_m, **geometry)
-        report = detect_layers(block, record.subap_mask, record.frame_rate_hz, record.subap_pitch_m)
+        try:
+            estimate = estimate_wind(block, record.subap_mask, record.frame_rate_hz,
+                                     record.subap_pitch_m, **geometry)
+            mask = record.subap_mask
+            if not options.all_subapertures:  # the layers as prex layers tracks them
+                diameter = record.telescope_diameter_m
+                mask = fully_illuminated_mask(mask, diameter, record.central_obstruction_m if diameter else None)
+            report = detect_layers(np.where(mask, block, np.nan), mask, record.frame_rate_hz,
+                                   record.subap_pitch_m)
+        except ValueError as exc:
+            raise ValueError("; ".join(problems) or str(exc)) from None
         estimate = classify_wind(estimate, report)
     except (ValueError, OSError) as exc:
         row["reason"] = f"{REASON_UNREADABLE}: {exc}"
         return row
     usable, reason = _reason(estimate.quality, report.classification)
+    explained = verdict_reason(estimate.quality, problems)
+    if not usable and explained and reason not in (REASON_SLOW, REASON_MULTIPLE):
+        reason = f"{reason}: {explained}"
     row.update(speed_m_s=estimate.speed_m_s, direction_deg=estimate.direction_deg,
                speed_err_m_s=estimate.speed_err_m_s, direction_err_deg=estimate.direction_err_deg,
                quality=estimate.quality, n_layers=len(report.layers),
@@ -400,15 +410,25 @@ def format_summary(summary: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from drivers.files.reader import find_telemetry_sources
+    from prex_ctrl.runtime.status import json_safe
 
     options = SurveyOptions(start_s=args.start_s, duration_s=args.duration_s,
-                            on_grid=args.on_grid,
+                            on_grid=args.on_grid, all_subapertures=args.all_subapertures,
                             sky_rotation_deg=args.sky_rotation_deg, aot_out=args.write_aot)
-    if args.jobs is not None and args.jobs < 1:
-        raise ValueError(f"--jobs: expected at least 1, got {args.jobs}")
-    if not args.scheduler_timeout_s > 0:
-        raise ValueError(f"--scheduler-timeout-s: expected a positive number, got "
-                         f"{args.scheduler_timeout_s}")
+    folder = Path(args.directory)
+    if folder.is_file():
+        raise ValueError(f"FOLDER {args.directory}: a file, not a folder (prex survey searches a folder; "
+                         f"for one file use prex wind or prex layers)")
+    if not folder.is_dir():
+        raise ValueError(f"FOLDER {args.directory}: no such folder")
+    if args.csv and args.report:
+        raise ValueError("--csv and --report: give one (--report DIR writes DIR/survey.csv)")
+    report_dir = flags.prepare_report_dir(args.report)
+    flags.prepare_report_dir(args.write_aot, "--write-aot")
+    if args.csv:
+        flags.prepare_report_dir(str(Path(args.csv).parent), "--csv")
+        if Path(args.csv).is_dir():
+            raise ValueError(f"--csv {args.csv}: a folder, expected a file name")
     paths = find_telemetry_sources(args.directory)
     if not paths:
         raise ValueError(f"{args.directory}: no telemetry files (.npz, AOT FITS) or ESO "
@@ -418,17 +438,18 @@ def run(args: argparse.Namespace) -> int:
                   scheduler_timeout_s=args.scheduler_timeout_s,
                   progress=lambda path: bar.step(Path(path).name))
     summary = summarise(rows)
+    payload = json.dumps(json_safe({"rows": rows, "summary": summary, "options": asdict(options)}), indent=2)
+    csv_file = report_dir / "survey.csv" if report_dir is not None else (Path(args.csv) if args.csv else None)
+    if report_dir is not None:
+        (report_dir / "survey.json").write_text(payload)
+    if csv_file is not None:
+        csv_file.write_text(to_csv(rows))
     if args.json:
-        text = json.dumps(json_safe({"rows": rows, "summary": summary,
-                                      "options": asdict(options)}), indent=2)
+        text = payload
     else:
-        text = to_csv(rows)
-    if args.csv:
-        Path(args.csv).write_text(to_csv(rows))
-        if not args.json:
-            text = ""
+        text = "" if csv_file is not None else to_csv(rows)
     if text:
         sys.stdout.write(text if text.endswith("\n") else text + "\n")
-    if not args.json:
+    if not args.json:  # the summary is a result, not progress: --quiet keeps it
         print(format_summary(summary), file=sys.stderr)
     return 0

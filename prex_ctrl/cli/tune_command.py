@@ -26,9 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
+from prex_ctrl.cli import options
 from prex_ctrl.control.modes import MODE_OPEN, MODE_PREX_WOOFER, MODE_WOOFER
 from prex_ctrl.runtime.status import json_safe
-from hil_sim.config import PlantConfig, load_plant_config
+from hil_sim.config import PlantConfig
 
 __all__ = ["OpenLoopSpectra", "format_designs", "register", "run", "tune_designs"]
 
@@ -92,11 +93,12 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--config", help="preset name or TOML file (default: vlti_gravity)")
     parser.add_argument("--telemetry", nargs="+", metavar="FILE",
                         help="open-loop telemetry files with FT OPD, one per telescope (default: run the plant)")
-    parser.add_argument("--seconds", type=float, default=10.0,
-                        help="simulated seconds of the open-loop plant run (default 10, at least 5)")
+    parser.add_argument("--seconds", type=options.at_least(5.0, "s", "the wind needs 2 s, the fade-in 0.5 s"),
+                        default=10.0, help="simulated seconds of the open-loop plant run (default 10, at least 5)")
     parser.add_argument("--seed", type=int, default=None, help="overrides simulation.seed")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--report", metavar="DIR", help="write the Bode and rejection plots (PNG) into DIR")
+    options.add_json(parser)
+    options.add_quiet(parser)
+    options.add_report(parser, "the Bode and rejection plots (PNG)")
     parser.set_defaults(run=run)
 
 
@@ -194,13 +196,13 @@ def write_figures(designs: dict, spectra, config: PlantConfig, noise_rms_m: floa
 def run(args: argparse.Namespace) -> int:
     from prex_ctrl.hil.in_process import ft_noise_rms_m
 
-    if not (math.isfinite(args.seconds) and args.seconds >= 5.0):
-        raise ValueError(f"--seconds {args.seconds}: at least 5 s (the wind needs 2 s, the fade-in 0.5 s)")
-    overrides = {} if args.telemetry else {"simulation.duration_s": args.seconds}
-    config = load_plant_config(args.config, overrides=overrides)
+    report_dir = options.prepare_report_dir(args.report)
+    flags = {} if args.telemetry else {"--seconds": ("simulation.duration_s", args.seconds)}
+    config = options.load_config_with_flags(args.config, flags)
 
     def progress(done: float, unit: str = "s of sky") -> None:
-        print(f"\rprex tune: open loop {done:5.1f} {unit}", end="", file=sys.stderr, flush=True)
+        if not args.quiet:
+            print(f"\rprex tune: open loop {done:5.1f} {unit}", end="", file=sys.stderr, flush=True)
 
     if args.telemetry:
         spectra = _telemetry_spectra(args.telemetry, lambda fraction: progress(fraction * 100.0, "% replayed"))
@@ -208,10 +210,11 @@ def run(args: argparse.Namespace) -> int:
     else:
         spectra = _plant_spectra(config, args.seconds, args.seed, progress)
         source = f"an open-loop plant run of {config.name} ({args.seconds:g} s)"
-    print(file=sys.stderr)
+    if not args.quiet:
+        print(file=sys.stderr)
     noise = ft_noise_rms_m(config, args.seed)
     designs = tune_designs(config, spectra, noise)
-    figures = write_figures(designs, spectra, config, noise, args.report) if args.report else []
+    figures = write_figures(designs, spectra, config, noise, report_dir) if report_dir is not None else []
     if args.json:
         payload = {"config": config.name, "source": "telemetry" if args.telemetry else "plant",
                    "baselines": list(spectra.baselines), "ft_noise_rms_nm": noise * 1e9,
