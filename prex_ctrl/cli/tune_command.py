@@ -167,29 +167,26 @@ def format_designs(designs: dict, baselines: list[str], source: str) -> str:
 
 def write_figures(designs: dict, spectra, config: PlantConfig, noise_rms_m: float, directory: str | Path) -> list[Path]:
     """Bode and rejection plots of both designs (``bode_<mode>.png``, ``rejection_<mode>.png``);
-    the rejection plot with the woofer's input (the baselines' mean OPD PSD; with P-REx the OPD
-    less the high-passed P-REx OPD, :func:`prex_ctrl.design.residual_budget.woofer_input_psd` with the
-    P-REx error taken as uncorrelated, exact for a zero crossover) and the FT noise."""
-    from prex_ctrl.design import woofer_input_psd
+    the rejection plot with the woofer's input
+    (:func:`prex_ctrl.reporting.woofer_input.woofer_input_spectrum`: the OPD, or with P-REx
+    the OPD less the high-passed P-REx OPD) and the FT noise."""
     from prex_ctrl.reporting.loop_plots import plot_bode, plot_rejection
-    from prex_ctrl.reporting.replay_plots import whitened_psd
+    from prex_ctrl.reporting.woofer_input import woofer_input_spectrum
 
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     sel = spectra.settled_frames
-    x = spectra.frame_true_opd_m[sel].T
-    f, px = whitened_psd(x, config.ao.frame_rate_hz)
-    _, pe = whitened_psd(x - spectra.prex_opd_m[sel].T, config.ao.frame_rate_hz)
     paths = []
     for mode, t in designs.items():
         slug = mode.replace("+", "_")
-        woofer_input = px.mean(axis=0)
-        if mode == MODE_PREX_WOOFER:  # what the woofer sees: the OPD less the high-passed P-REx
-            woofer_input = woofer_input_psd(f, px.mean(axis=0), pe.mean(axis=0), float(t.crossover_hz or 0.0),
-                                            config.ao.frame_rate_hz)
+        crossover = float(t.crossover_hz or 0.0) if mode == MODE_PREX_WOOFER else None
+        f, woofer_input = woofer_input_spectrum(spectra.frame_true_opd_m[sel], spectra.prex_opd_m[sel],
+                                                config.ao.frame_rate_hz, crossover)
+        label = "OPD PSD (woofer input)" if crossover is None else \
+            f"OPD - P-REx high-passed at {crossover:.3g} Hz (woofer input)"
         paths.append(plot_bode(t.loop, out / f"bode_{slug}.png"))
         paths.append(plot_rejection(t.loop, out / f"rejection_{slug}.png", opd_psd=woofer_input, f=f,
-                                    noise_rms_m=noise_rms_m))
+                                    noise_rms_m=noise_rms_m, input_label=label))
     return paths
 
 

@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike
 
 from prex_ctrl.estimation.layers import LayerReport
 
-__all__ = ["montage_lags", "plot_layer_montage"]
+__all__ = ["layer_montage_figure", "montage_lags", "plot_layer_montage"]
 
 #: Verdict of each classification, as the montage's title says it.
 VERDICTS = {
@@ -54,6 +54,24 @@ def plot_layer_montage(
     title: str = "",
     max_maps: int = 12,
 ) -> Path:
+    """:func:`layer_montage_figure` written to ``path`` (``.png``); returns ``path``."""
+    out = Path(path)
+    if out.suffix.lower() != ".png":
+        raise ValueError(f"path must name a .png file, got {str(path)!r}")
+    fig = layer_montage_figure(maps, lags_frames, report, title=title, max_maps=max_maps)
+    FigureCanvasAgg(fig)
+    fig.savefig(out, dpi=110)
+    return out
+
+
+def layer_montage_figure(
+    maps: ArrayLike,
+    lags_frames: Sequence[int],
+    report: LayerReport,
+    *,
+    title: str = "",
+    max_maps: int = 12,
+) -> Figure:
     """The covariance maps for increasing dt with the peaks and the layer tracks (module docstring).
 
     Parameters
@@ -66,8 +84,6 @@ def plot_layer_montage(
         (with the zero offset it adds, i.e. the offsets of ``report.lags``).
     report : LayerReport
         The detection on the same data.
-    path : str or path-like
-        Output ``.png``.
     title : str
         First line of the figure title (e.g. the file).
     max_maps : int
@@ -75,8 +91,7 @@ def plot_layer_montage(
 
     Returns
     -------
-    Path
-        ``path``.
+    matplotlib.figure.Figure
     """
     maps = np.asarray(maps, dtype=float)
     lags = [int(lag) for lag in lags_frames]
@@ -86,9 +101,6 @@ def plot_layer_montage(
     missing = [lag for lag in lags if lag not in by_lag]
     if missing:
         raise ValueError(f"lags_frames: offsets {missing} are not in the report's lags {sorted(by_lag)}")
-    out = Path(path)
-    if out.suffix.lower() != ".png":
-        raise ValueError(f"path must name a .png file, got {str(path)!r}")
     shown = montage_lags(lags, max_maps)
     if not shown:
         raise ValueError("lags_frames: expected at least one offset > 0")
@@ -139,7 +151,7 @@ def plot_layer_montage(
     ax.set_title("layer tracks |r| = |v| dt / pitch", fontsize=8)
     ax.tick_params(labelsize=7)
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=6, loc="upper left")
+    ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.22), borderaxespad=0.0)
     for extra in axes[n_panels:]:
         extra.set_visible(False)
     if image is not None:
@@ -148,6 +160,4 @@ def plot_layer_montage(
     verdict = VERDICTS.get(report.classification, report.classification)
     head = f"{title}\n" if title else ""
     fig.suptitle(f"{head}Covariance maps of the POL slopes: {verdict}", fontsize=10)
-    FigureCanvasAgg(fig)
-    fig.savefig(out, dpi=110)
-    return out
+    return fig

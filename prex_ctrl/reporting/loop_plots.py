@@ -16,7 +16,11 @@ from numpy.typing import ArrayLike
 
 from prex_ctrl.design import LoopModel, residual_budget
 
-__all__ = ["plot_bode", "plot_rejection"]
+__all__ = ["PHASE_FLOOR_DEG", "bode_figure", "plot_bode", "plot_rejection", "rejection_figure"]
+
+#: Lowest phase the Bode plot shows, deg: the delay's phase keeps falling (to ~-900 deg at the
+#: FT Nyquist frequency), which would squash the margins, read at -180 deg, into a sliver.
+PHASE_FLOOR_DEG = -360.0
 
 _BOX = {"boxstyle": "round,pad=0.2", "facecolor": "white", "edgecolor": "none", "alpha": 0.8}
 
@@ -40,6 +44,11 @@ def _title(loop: LoopModel) -> str:
             f"(+ 1 for the exposure)")
 
 
+def _legend_outside(ax, **kw) -> None:
+    """The legend to the right of the axes, never over the data."""
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, **kw)
+
+
 def _save(fig: Figure, path: str | PathLike[str]) -> Path:
     out = Path(path)
     if out.suffix.lower() != ".png":
@@ -55,22 +64,23 @@ def _db(x: np.ndarray) -> np.ndarray:
         return 20.0 * np.log10(np.abs(x))
 
 
-def plot_bode(loop: LoopModel, path: str | PathLike[str], f_hz: ArrayLike | None = None) -> Path:
+def bode_figure(loop: LoopModel, f_hz: ArrayLike | None = None) -> Figure:
     """Bode plot of the open loop ``L(z)`` up to the FT Nyquist frequency, margins annotated.
+
+    The gain crossover ``|L| = 1`` (where the phase margin is read) and the phase crossover
+    ``arg L = -180 deg`` (the gain margin) are marked, and the title quotes the same
+    frequencies. The phase axis stops at :data:`PHASE_FLOOR_DEG`.
 
     Parameters
     ----------
     loop : LoopModel
         The loop (:func:`prex_ctrl.design.loop_model.woofer_loop`).
-    path : str or path-like
-        Output ``.png`` file.
     f_hz : array_like, optional
         Frequencies, Hz (default: :meth:`LoopModel.frequency_grid`).
 
     Returns
     -------
-    Path
-        ``path``.
+    matplotlib.figure.Figure
     """
     loop = _check_loop(loop)
     resp = loop.response(None if f_hz is None else np.asarray(f_hz, dtype=float))
@@ -80,44 +90,55 @@ def plot_bode(loop: LoopModel, path: str | PathLike[str], f_hz: ArrayLike | None
     # put the phase of the low-frequency end in (-180, 180]
     phase -= 360.0 * np.round((phase[0] + 1e-9) / 360.0)
 
-    fig = Figure(figsize=(8.0, 6.5), layout="constrained")
+    fig = Figure(figsize=(9.0, 6.5), layout="constrained")
     ax_m, ax_p = fig.subplots(2, 1, sharex=True)
     ax_m.semilogx(f, mag, color="C0", label="|L|")
-    ax_m.axhline(0.0, color="0.5", lw=0.8, ls="--")
+    ax_m.axhline(0.0, color="0.5", lw=0.8, ls="--", label="|L| = 1 (0 dB)")
     ax_m.set_ylabel("open-loop gain |L| (dB)")
     ax_p.semilogx(f, phase, color="C0", label="arg L")
-    ax_p.axhline(-180.0, color="0.5", lw=0.8, ls="--")
-    ax_p.set_ylabel("open-loop phase (deg)")
+    ax_p.axhline(-180.0, color="0.5", lw=0.8, ls="--", label="-180 deg")
+    clipped = bool(np.nanmin(phase) < PHASE_FLOOR_DEG)
+    ax_p.set_ylabel("open-loop phase (deg)" + (f"\n(cut at {PHASE_FLOOR_DEG:g})" if clipped else ""))
     ax_p.set_xlabel("frequency (Hz)")
     ax_m.set_ylim(max(np.nanmin(mag[np.isfinite(mag)]) - 5.0, -80.0), np.nanmax(mag[np.isfinite(mag)]) + 5.0)
+    top = max(float(np.nanmax(phase)), -180.0 + (loop.phase_margin_deg if math.isfinite(loop.phase_margin_deg) else 0.0))
+    ax_p.set_ylim(max(float(np.nanmin(phase)), PHASE_FLOOR_DEG) - 10.0, top + 20.0)
 
     gm_txt = "GM = inf" if math.isinf(loop.gain_margin) else \
         f"GM = {loop.gain_margin:.2f} ({20 * math.log10(loop.gain_margin):.1f} dB)"
     pm_txt = f"PM = {loop.phase_margin_deg:.1f} deg"
+    crossings = []
     if math.isfinite(loop.gain_crossover_hz):
         fc = loop.gain_crossover_hz
-        ax_m.axvline(fc, color="C1", lw=0.8)
+        ax_m.axvline(fc, color="C1", lw=0.8, label=f"|L| = 1 at {fc:.3g} Hz")
         ax_p.axvline(fc, color="C1", lw=0.8)
         ax_p.annotate("", xy=(fc, -180.0), xytext=(fc, -180.0 + loop.phase_margin_deg),
                       arrowprops={"arrowstyle": "<->", "color": "C1"})
         ax_p.text(fc * 1.1, -180.0 + 0.5 * loop.phase_margin_deg, f"{pm_txt}\nat {fc:.3g} Hz", color="C1",
                   va="center", bbox=_BOX)
+        crossings.append(f"|L| = 1 at {fc:.3g} Hz")
     if math.isfinite(loop.gain_margin) and math.isfinite(loop.phase_crossover_hz):
         fp = loop.phase_crossover_hz
         gm_db = 20.0 * math.log10(loop.gain_margin)
-        ax_m.axvline(fp, color="C3", lw=0.8)
+        ax_m.axvline(fp, color="C3", lw=0.8, label=f"arg L = -180 deg at {fp:.3g} Hz")
         ax_p.axvline(fp, color="C3", lw=0.8)
         ax_m.annotate("", xy=(fp, 0.0), xytext=(fp, -gm_db), arrowprops={"arrowstyle": "<->", "color": "C3"})
-        bottom, top = ax_m.get_ylim()
-        ax_m.set_ylim(min(bottom, -gm_db - 20.0), top)  # room for the label under the arrow
+        bottom, top_m = ax_m.get_ylim()
+        ax_m.set_ylim(min(bottom, -gm_db - 20.0), top_m)  # room for the label under the arrow
         ax_m.text(fp / 1.1, -gm_db - 4.0, f"{gm_txt}\nat {fp:.3g} Hz", color="C3", va="top", ha="right", bbox=_BOX)
+        crossings.append(f"arg L = -180 deg at {fp:.3g} Hz")
     stab = "stable" if loop.stable else "UNSTABLE"
-    ax_m.set_title(f"{_title(loop)}\n{gm_txt}, {pm_txt}, {stab}; |S| = 1 at {loop.rejection_bandwidth_hz:.3g} Hz",
-                   fontsize=9)
+    ax_m.set_title(f"{_title(loop)}\n{gm_txt}, {pm_txt}, {stab}; {', '.join(crossings)}", fontsize=9)
     for ax in (ax_m, ax_p):
         ax.grid(True, which="both", alpha=0.3)
         ax.set_xlim(f[0], f[-1])
-    return _save(fig, path)
+        _legend_outside(ax, fontsize=8)
+    return fig
+
+
+def plot_bode(loop: LoopModel, path: str | PathLike[str], f_hz: ArrayLike | None = None) -> Path:
+    """:func:`bode_figure` written to ``path`` (``.png``); returns ``path``."""
+    return _save(bode_figure(loop, f_hz), path)
 
 
 def plot_rejection(
@@ -126,7 +147,19 @@ def plot_rejection(
     opd_psd: ArrayLike | None = None,
     f: ArrayLike | None = None,
     noise_rms_m: float | None = None,
+    input_label: str = "OPD PSD (woofer input)",
 ) -> Path:
+    """:func:`rejection_figure` written to ``path`` (``.png``); returns ``path``."""
+    return _save(rejection_figure(loop, opd_psd, f, noise_rms_m, input_label), path)
+
+
+def rejection_figure(
+    loop: LoopModel,
+    opd_psd: ArrayLike | None = None,
+    f: ArrayLike | None = None,
+    noise_rms_m: float | None = None,
+    input_label: str = "OPD PSD (woofer input)",
+) -> Figure:
     r"""Rejection :math:`|S|^2` and noise transfer :math:`|N|^2`, and optionally the OPD and residual PSDs.
 
     With ``opd_psd`` (one-sided, m^2/Hz, on ``f`` in Hz) a second panel shows it with the
@@ -138,19 +171,19 @@ def plot_rejection(
     ----------
     loop : LoopModel
         The loop.
-    path : str or path-like
-        Output ``.png`` file.
     opd_psd : array_like, shape (n_f,), optional
-        OPD PSD, m^2/Hz.
+        PSD of the woofer's input, m^2/Hz: the OPD, or with P-REx the OPD less the high-passed
+        P-REx OPD (:func:`prex_ctrl.reporting.woofer_input.woofer_input_spectrum`).
     f : array_like, shape (n_f,), optional
         Its frequencies, Hz (required with ``opd_psd``).
     noise_rms_m : float, optional
         FT noise per measurement, m rms.
+    input_label : str
+        Legend of the input PSD.
 
     Returns
     -------
-    Path
-        ``path``.
+    matplotlib.figure.Figure
     """
     loop = _check_loop(loop)
     if (opd_psd is None) != (f is None):
@@ -158,7 +191,7 @@ def plot_rejection(
     resp = loop.response()
     fg = resp.f_hz
     two = opd_psd is not None
-    fig = Figure(figsize=(8.0, 6.5 if two else 4.0), layout="constrained")
+    fig = Figure(figsize=(10.0, 6.5 if two else 4.0), layout="constrained")
     axes = fig.subplots(2 if two else 1, 1, sharex=False)
     ax_s = axes[0] if two else axes
     ax_s.semilogx(fg, _db(resp.sensitivity), color="C0", label="rejection |S|^2")
@@ -182,7 +215,7 @@ def plot_rejection(
     ax_s.set_ylim(bottom=max(ax_s.get_ylim()[0], -80.0))
     ax_s.set_xlim(fg[0], fg[-1])
     ax_s.grid(True, which="both", alpha=0.3)
-    ax_s.legend(loc="lower right", fontsize=8)
+    _legend_outside(ax_s, fontsize=8)
 
     if two:
         ax = axes[1]
@@ -193,7 +226,7 @@ def plot_rejection(
         keep = (fx > 0) & (fx <= loop.nyquist_hz)
         r = loop.response(fx[keep])
         resid = np.abs(r.true_rejection) ** 2 * np.sinc(fx[keep] * loop.dt) ** 2 * x[keep]
-        ax.loglog(fx[fx > 0], x[fx > 0], color="0.3", label="OPD PSD (woofer input)")
+        ax.loglog(fx[fx > 0], x[fx > 0], color="0.3", label=input_label)
         ax.loglog(fx[keep], resid, color="C0", label="residual, disturbance part")
         label = "residual OPD PSD"
         if noise_rms_m is not None:
@@ -209,6 +242,6 @@ def plot_rejection(
         ax.set_xlabel("frequency (Hz)")
         ax.set_ylabel("PSD (m$^2$/Hz)")
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(loc="lower left", fontsize=8)
-    return _save(fig, path)
+        _legend_outside(ax, fontsize=8)
+    return fig
 

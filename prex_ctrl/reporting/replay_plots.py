@@ -38,7 +38,12 @@ from prex_ctrl.estimation.spectra import (
 
 __all__ = [
     "PrexComparison",
+    "coherence_figure",
     "compare_prex",
+    "prex_psd_figure",
+    "prex_time_series_figure",
+    "reverse_cumulative_figure",
+    "wind_history_figure",
     "format_rms_table",
     "plot_coherence",
     "plot_prex_psd",
@@ -286,11 +291,17 @@ def _panels(n: int, width: float = 4.2, height: float = 3.2) -> tuple[Figure, li
     return fig, list(axes[:n])
 
 
+def _figure_legend(fig: Figure, ax) -> None:
+    """One legend for all panels (they draw the same series), below them, never over the data."""
+    handles = [h for h in ax.get_lines() if not h.get_label().startswith("_")]
+    fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), fontsize=8)
+
+
 def _ref_label(reference: str) -> str:
     return "true OPD" if reference == "true" else "FT OPD"
 
 
-def plot_prex_psd(comparison: PrexComparison, path: str | PathLike[str]) -> Path:
+def prex_psd_figure(comparison: PrexComparison) -> Figure:
     """PSD of the reference OPD, the P-REx OPD and the residual per baseline, with the f^-17/3 trend.
 
     Perera et al. (2021) figure 11 (there as the square-root PSD with f^-17/6). The trend is
@@ -299,8 +310,7 @@ def plot_prex_psd(comparison: PrexComparison, path: str | PathLike[str]) -> Path
 
     Returns
     -------
-    Path
-        ``path``.
+    matplotlib.figure.Figure
     """
     c = comparison
     fig, axes = _panels(len(c.baselines))
@@ -317,7 +327,7 @@ def plot_prex_psd(comparison: PrexComparison, path: str | PathLike[str]) -> Path
         title = c.baselines[b]
         if math.isfinite(t):
             ax.axvline(t, color="k", ls=":", lw=0.9)
-            title += f": turnover {t:.2g} Hz"
+            title += f": turnover {t:.3g} Hz"
         ax.set_title(title, fontsize=9)
         positive = c.psd_opd_m2_hz[b][c.psd_opd_m2_hz[b] > 0]
         if positive.size:
@@ -326,20 +336,19 @@ def plot_prex_psd(comparison: PrexComparison, path: str | PathLike[str]) -> Path
         ax.set_xlabel("frequency (Hz)")
         ax.set_ylabel("PSD (m$^2$/Hz)")
         ax.grid(True, which="both", alpha=0.25)
-    axes[0].legend(fontsize=7, loc="lower left")
+    _figure_legend(fig, axes[0])
     fig.suptitle(f"OPD PSD: P-REx vs {_ref_label(c.reference)} ({c.n_samples / c.rate_hz:.3g} s)", fontsize=10)
-    return _save(fig, path)
+    return fig
 
 
-def plot_reverse_cumulative(comparison: PrexComparison, path: str | PathLike[str]) -> Path:
+def reverse_cumulative_figure(comparison: PrexComparison) -> Figure:
     """Reverse cumulative rms (rms above f) of the OPD, the P-REx OPD and the residual, per baseline.
 
     Perera et al. (2021) figure 12; the values at 1 Hz (the paper's table) are marked.
 
     Returns
     -------
-    Path
-        ``path``.
+    matplotlib.figure.Figure
     """
     c = comparison
     fig, axes = _panels(len(c.baselines))
@@ -349,31 +358,30 @@ def plot_reverse_cumulative(comparison: PrexComparison, path: str | PathLike[str
     for b, ax in enumerate(axes):
         for key, p in series.items():
             curve = reverse_cumulative_rms(f, p[b])
-            ax.loglog(f, curve * 1e9, color=_COLOURS[key], lw=1.0,
-                      label=f"{labels[key]}: {c.rms_1hz_m[key][b] * 1e9:.0f} nm above 1 Hz")
+            ax.loglog(f, curve * 1e9, color=_COLOURS[key], lw=1.0, label=labels[key])
             ax.plot([RMS_FREQUENCY_HZ], [c.rms_1hz_m[key][b] * 1e9], "o", color=_COLOURS[key], ms=3)
         ax.axvline(RMS_FREQUENCY_HZ, color="0.5", ls=":", lw=0.9)
-        ax.set_title(c.baselines[b], fontsize=9)
+        ax.set_title(f"{c.baselines[b]}, above 1 Hz: " + ", ".join(
+            f"{labels[key]} {c.rms_1hz_m[key][b] * 1e9:.0f}" for key in series) + " nm", fontsize=8)
         ax.set_xlabel("frequency f (Hz)")
         ax.set_ylabel("rms above f (nm)")
         ax.grid(True, which="both", alpha=0.25)
-        ax.legend(fontsize=7, loc="lower left")
+    _figure_legend(fig, axes[0])
     fig.suptitle(f"Reverse cumulative rms: P-REx vs {_ref_label(c.reference)}", fontsize=10)
-    return _save(fig, path)
+    return fig
 
 
-def plot_coherence(comparison: PrexComparison, path: str | PathLike[str]) -> Path:
+def coherence_figure(comparison: PrexComparison) -> Figure:
     """Coherence of the P-REx OPD with the reference OPD, every baseline on one axis.
 
     Perera et al. (2021) figure 13, with the incoherent level ~1/K (K Welch segments).
 
     Returns
     -------
-    Path
-        ``path``.
+    matplotlib.figure.Figure
     """
     c = comparison
-    fig = Figure(figsize=(7.5, 4.2), layout="constrained")
+    fig = Figure(figsize=(10.5, 4.2), layout="constrained")
     ax = fig.subplots()
     for b, name in enumerate(c.baselines):
         ax.semilogx(c.f_hz, c.coherence[b], lw=1.0, color=f"C{b % 10}",
@@ -385,14 +393,14 @@ def plot_coherence(comparison: PrexComparison, path: str | PathLike[str]) -> Pat
     ax.set_ylabel("coherence $|P_{xy}|^2 / (P_{xx} P_{yy})$")
     ax.set_title(f"Coherence of the P-REx OPD with the {_ref_label(c.reference)}", fontsize=10)
     ax.grid(True, which="both", alpha=0.25)
-    ax.legend(fontsize=7, loc="lower left")
-    return _save(fig, path)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    return fig
 
 
-def plot_prex_time_series(
+def prex_time_series_figure(
     time_s: ArrayLike, opd_m: ArrayLike, prex_m: ArrayLike, baselines: Sequence[str],
-    path: str | PathLike[str], reference: str = "true", start_s: float | None = None,
-) -> Path:
+    reference: str = "true", start_s: float | None = None,
+) -> Figure:
     """Reference OPD, P-REx OPD and their difference against time, per baseline (figure 1, left).
 
     The P-REx OPD is cumulative from an arbitrary origin, so each series is shown about its
@@ -406,8 +414,6 @@ def plot_prex_time_series(
         Reference and P-REx OPD, m.
     baselines : sequence of str
         Names of the columns.
-    path : str or path-like
-        Output ``.png``.
     reference : str
         ``"true"`` or ``"ft"``.
     start_s : float, optional
@@ -415,7 +421,7 @@ def plot_prex_time_series(
 
     Returns
     -------
-    Path
+    matplotlib.figure.Figure
     """
     t = np.asarray(time_s, dtype=float)
     x = np.asarray(opd_m, dtype=float)
@@ -429,22 +435,21 @@ def plot_prex_time_series(
         r = xb - pb
         ax.plot(t, xb * 1e6, color=_COLOURS["opd"], lw=0.9, label=_ref_label(reference))
         ax.plot(t, pb * 1e6, color=_COLOURS["prex"], lw=0.9, label="P-REx OPD")
-        ax.plot(t, r * 1e6, color=_COLOURS["residual"], lw=0.9,
-                label=f"residual (std {r[sel].std() * 1e9:.0f} nm after {start:.3g} s)")
+        ax.plot(t, r * 1e6, color=_COLOURS["residual"], lw=0.9, label="residual")
         ax.axvline(start, color="0.5", ls=":", lw=0.9)
-        ax.set_title(baselines[b], fontsize=9)
+        ax.set_title(f"{baselines[b]}: residual std {r[sel].std() * 1e9:.0f} nm after {start:.3g} s", fontsize=9)
         ax.set_xlabel("time (s)")
         ax.set_ylabel("OPD about its mean (um)")
         ax.grid(True, alpha=0.25)
-        ax.legend(fontsize=7, loc="upper left")
+    _figure_legend(fig, axes[0])
     fig.suptitle(f"P-REx OPD vs {_ref_label(reference)}", fontsize=10)
-    return _save(fig, path)
+    return fig
 
 
-def plot_wind_history(
+def wind_history_figure(
     history: Sequence[tuple[float, Sequence, object]], telescopes: Sequence[str],
-    path: str | PathLike[str], true_wind: tuple[float, float] | None = None,
-) -> Path:
+    true_wind: tuple[float, float] | None = None,
+) -> Figure:
     """Wind fits against time: speed and direction per telescope, with the filtered state.
 
     Parameters
@@ -456,16 +461,14 @@ def plot_wind_history(
         telescope (drawn in the telescope's colour).
     telescopes : sequence of str
         Telescope names, in the estimates' order.
-    path : str or path-like
-        Output ``.png``.
     true_wind : (speed m/s, direction deg), optional
         The wind of the strongest simulated layer, drawn dashed.
 
     Returns
     -------
-    Path
+    matplotlib.figure.Figure
     """
-    fig = Figure(figsize=(8.0, 5.5), layout="constrained")
+    fig = Figure(figsize=(9.5, 5.5), layout="constrained")
     ax_s, ax_d = fig.subplots(2, 1, sharex=True)
     times = np.array([h[0] for h in history], dtype=float)
     for i, name in enumerate(telescopes):
@@ -501,6 +504,37 @@ def plot_wind_history(
     ax_d.set_xlabel("time of the wind fit (s)")
     for ax in (ax_s, ax_d):
         ax.grid(True, alpha=0.25)
-    ax_s.legend(fontsize=7, ncols=3, loc="best")
+    ax_s.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     ax_s.set_title("Wind fits per telescope (x: quality not ok) and the filtered wind", fontsize=10)
-    return _save(fig, path)
+    return fig
+
+
+def plot_prex_psd(comparison: PrexComparison, path: str | PathLike[str]) -> Path:
+    """:func:`prex_psd_figure` written to ``path`` (``.png``)."""
+    return _save(prex_psd_figure(comparison), path)
+
+
+def plot_reverse_cumulative(comparison: PrexComparison, path: str | PathLike[str]) -> Path:
+    """:func:`reverse_cumulative_figure` written to ``path`` (``.png``)."""
+    return _save(reverse_cumulative_figure(comparison), path)
+
+
+def plot_coherence(comparison: PrexComparison, path: str | PathLike[str]) -> Path:
+    """:func:`coherence_figure` written to ``path`` (``.png``)."""
+    return _save(coherence_figure(comparison), path)
+
+
+def plot_prex_time_series(
+    time_s: ArrayLike, opd_m: ArrayLike, prex_m: ArrayLike, baselines: Sequence[str],
+    path: str | PathLike[str], reference: str = "true", start_s: float | None = None,
+) -> Path:
+    """:func:`prex_time_series_figure` written to ``path`` (``.png``)."""
+    return _save(prex_time_series_figure(time_s, opd_m, prex_m, baselines, reference, start_s), path)
+
+
+def plot_wind_history(
+    history: Sequence[tuple[float, Sequence, object]], telescopes: Sequence[str],
+    path: str | PathLike[str], true_wind: tuple[float, float] | None = None,
+) -> Path:
+    """:func:`wind_history_figure` written to ``path`` (``.png``)."""
+    return _save(wind_history_figure(history, telescopes, true_wind), path)
