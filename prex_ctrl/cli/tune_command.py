@@ -171,7 +171,7 @@ def write_figures(designs: dict, spectra, config: PlantConfig, noise_rms_m: floa
     (:func:`prex_ctrl.reporting.woofer_input.woofer_input_spectrum`: the OPD, or with P-REx
     the OPD less the high-passed P-REx OPD) and the FT noise."""
     from prex_ctrl.reporting.loop_plots import plot_bode, plot_rejection
-    from prex_ctrl.reporting.woofer_input import woofer_input_spectrum
+    from prex_ctrl.reporting.woofer_input import woofer_input_label, woofer_input_spectrum
 
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
@@ -182,8 +182,7 @@ def write_figures(designs: dict, spectra, config: PlantConfig, noise_rms_m: floa
         crossover = float(t.crossover_hz or 0.0) if mode == MODE_PREX_WOOFER else None
         f, woofer_input = woofer_input_spectrum(spectra.frame_true_opd_m[sel], spectra.prex_opd_m[sel],
                                                 config.ao.frame_rate_hz, crossover)
-        label = "OPD PSD (woofer input)" if crossover is None else \
-            f"OPD - P-REx high-passed at {crossover:.3g} Hz (woofer input)"
+        label = woofer_input_label(crossover)
         paths.append(plot_bode(t.loop, out / f"bode_{slug}.png"))
         paths.append(plot_rejection(t.loop, out / f"rejection_{slug}.png", opd_psd=woofer_input, f=f,
                                     noise_rms_m=noise_rms_m, input_label=label))

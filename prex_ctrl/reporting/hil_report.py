@@ -42,7 +42,7 @@ from matplotlib.figure import Figure
 from prex_ctrl.control.modes import MODE_OPEN, MODE_PREX_WOOFER, MODE_WOOFER
 from prex_ctrl.reporting import replay_plots as rp
 from prex_ctrl.reporting.loop_plots import plot_bode, plot_rejection
-from prex_ctrl.reporting.woofer_input import woofer_input_spectrum
+from prex_ctrl.reporting.woofer_input import woofer_input_label, woofer_input_spectrum
 from prex_ctrl.runtime.status import json_safe
 
 if TYPE_CHECKING:  # the report only reads these
@@ -297,8 +297,7 @@ def write_hil_report(
             crossover = float(r.tuning.crossover_hz or 0.0) if r.mode == MODE_PREX_WOOFER else None
             f, woofer_input = woofer_input_spectrum(open_r.frame_true_opd_m[sel], open_r.prex_opd_m[sel], rate,
                                                     crossover)
-            label = "OPD PSD (woofer input)" if crossover is None else \
-                f"OPD - P-REx high-passed at {crossover:.3g} Hz (woofer input)"
+            label = woofer_input_label(crossover)
             figures.append(plot_bode(r.tuning.loop, out / f"bode_{slug}.png"))
             figures.append(plot_rejection(r.tuning.loop, out / f"rejection_{slug}.png",
                                           opd_psd=woofer_input, f=f, input_label=label))

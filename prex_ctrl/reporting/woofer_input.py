@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["woofer_input_spectrum"]
+__all__ = ["woofer_input_label", "woofer_input_spectrum"]
 
 
 def woofer_input_spectrum(opd_m: ArrayLike, prex_opd_m: ArrayLike, rate_hz: float,
@@ -44,3 +44,12 @@ def woofer_input_spectrum(opd_m: ArrayLike, prex_opd_m: ArrayLike, rate_hz: floa
         return f, px.mean(axis=0)
     _, pe = whitened_psd(x - np.asarray(prex_opd_m, dtype=float).T, rate_hz)
     return f, woofer_input_psd(f, px.mean(axis=0), pe.mean(axis=0), float(crossover_hz), rate_hz)
+
+
+def woofer_input_label(crossover_hz: float | None) -> str:
+    """The legend of :func:`woofer_input_spectrum`'s PSD."""
+    if crossover_hz is None:
+        return "OPD (woofer input)"
+    if crossover_hz == 0.0:
+        return "OPD - P-REx OPD (woofer input; crossover 0: P-REx not high-passed)"
+    return f"OPD - P-REx high-passed at {crossover_hz:.3g} Hz (woofer input)"
