@@ -40,6 +40,7 @@ __all__ = [
     "PrexComparison",
     "coherence_figure",
     "compare_prex",
+    "noise_floor_frequency",
     "prex_psd_figure",
     "prex_time_series_figure",
     "reverse_cumulative_figure",
@@ -99,6 +100,30 @@ def _band_or_nearest(f: NDArray, values: NDArray, f_lo: float, f_hi: float) -> N
     return np.atleast_1d(values[..., int(np.argmin(np.abs(f - 0.5 * (f_lo + f_hi))))])
 
 
+#: A reference PSD within this factor of its white floor is taken as measurement noise.
+NOISE_FLOOR_FACTOR = 3.0
+
+
+def noise_floor_frequency(f: ArrayLike, psd_ref: ArrayLike) -> float:
+    """Lowest frequency above which a measured OPD's PSD stays at its white noise floor, Hz.
+
+    The floor is the median PSD over the top half-decade below Nyquist (a fringe tracker's
+    white measurement noise; the atmospheric OPD falls as f^-17/3 far below it there). The
+    answer is the frequency after the last bin, smoothed over 9 bins, above
+    :data:`NOISE_FLOOR_FACTOR` times the floor; the top frequency if none reaches it.
+    """
+    fa = np.asarray(f, dtype=float)
+    pa = np.asarray(psd_ref, dtype=float)
+    floor = float(np.median(pa[fa >= fa[-1] / math.sqrt(10.0)]))
+    k = min(9, pa.size)
+    logs = np.pad(np.log(np.maximum(pa, 1e-300)), (k // 2, k - 1 - k // 2), mode="edge")
+    smooth = np.convolve(logs, np.ones(k) / k, mode="valid")
+    above = np.flatnonzero(smooth > math.log(NOISE_FLOOR_FACTOR * floor))
+    if above.size == 0:
+        return float(fa[0])
+    return float(fa[min(above[-1] + 1, fa.size - 1)])
+
+
 def whitened_psd(x: ArrayLike, fs: float, nperseg: int | None = None) -> tuple[NDArray, NDArray]:
     """One-sided PSD of (..., T) series by Welch on their first differences (module docstring).
 
@@ -152,6 +177,10 @@ class PrexComparison:
         Turnover frequency (residual PSD above the OPD's), Hz; NaN when there is none.
     coherence_below_1hz, coherence_1_3hz : ndarray, shape (n_baselines,)
         Mean coherence over (0, 1] Hz and [1, 3] Hz.
+    noise_floor_hz : ndarray, shape (n_baselines,)
+        For a fringe-tracker reference, the frequency above which its OPD is its measurement
+        noise (:func:`noise_floor_frequency`), Hz; the turnover is searched below it (above,
+        the residual and the FT OPD are the same noise and cross at random). Inf for the truth.
     incoherent_level : float
         Coherence of incoherent series, ~1 / (number of Welch segments).
     """
@@ -173,6 +202,7 @@ class PrexComparison:
     coherence_below_1hz: NDArray[np.float64]
     coherence_1_3hz: NDArray[np.float64]
     incoherent_level: float
+    noise_floor_hz: NDArray[np.float64] = field(default_factory=lambda: np.array([]))
 
     def to_dict(self) -> dict:
         """Per-baseline numbers in nm and Hz, JSON-ready lists (NaN stays NaN)."""
@@ -189,6 +219,7 @@ class PrexComparison:
             "turnover_hz": [float(v) for v in self.turnover_hz],
             "coherence_below_1hz": [float(v) for v in self.coherence_below_1hz],
             "coherence_1_3hz": [float(v) for v in self.coherence_1_3hz],
+            "noise_floor_hz": [float(v) for v in self.noise_floor_hz],
         }
 
 
@@ -237,7 +268,10 @@ def compare_prex(
     _, pr = whitened_psd(rt, rate_hz, n)
     _, coh = coherence(np.diff(xt, axis=-1), np.diff(pt, axis=-1), rate_hz, n)
     coh = coh[..., 1:]
-    turnover = np.array([turnover_frequency(f, pr[b], px[b]) for b in range(x.shape[1])])
+    floor = np.array([noise_floor_frequency(f, px[b]) if reference == "ft" else math.inf
+                      for b in range(x.shape[1])])
+    turnover = np.array([turnover_frequency(f, pr[b], px[b], f_max=None if math.isinf(floor[b]) else floor[b])
+                         for b in range(x.shape[1])])
     c_lo = _band_or_nearest(f, coh, 0.0, 1.0)
     c_mid = _band_or_nearest(f, coh, 1.0, 3.0)
     segments = max(1, 2 * (x.shape[0] - 1) // n - 1)  # 50 % overlap
@@ -248,7 +282,7 @@ def compare_prex(
         rms_1hz_m={"opd": rms_above(f, px, RMS_FREQUENCY_HZ), "prex": rms_above(f, pp, RMS_FREQUENCY_HZ),
                    "residual": rms_above(f, pr, RMS_FREQUENCY_HZ)},
         turnover_hz=turnover, coherence_below_1hz=c_lo, coherence_1_3hz=c_mid,
-        incoherent_level=1.0 / segments,
+        incoherent_level=1.0 / segments, noise_floor_hz=floor,
     )
 
 
@@ -293,8 +327,8 @@ def _panels(n: int, width: float = 4.2, height: float = 3.2) -> tuple[Figure, li
 
 def _figure_legend(fig: Figure, ax) -> None:
     """One legend for all panels (they draw the same series), below them, never over the data."""
-    handles = [h for h in ax.get_lines() if not h.get_label().startswith("_")]
-    fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), fontsize=8)
+    handles, labels = ax.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncols=len(handles), fontsize=8)
 
 
 def _ref_label(reference: str) -> str:
@@ -325,9 +359,15 @@ def prex_psd_figure(comparison: PrexComparison) -> Figure:
         ax.loglog(hi, piston_trend_17_3(hi, anchor, level), color="k", ls="--", lw=0.9, label="$f^{-17/3}$")
         t = c.turnover_hz[b]
         title = c.baselines[b]
+        floor = c.noise_floor_hz[b] if len(c.noise_floor_hz) else math.inf
         if math.isfinite(t):
             ax.axvline(t, color="k", ls=":", lw=0.9)
             title += f": turnover {t:.3g} Hz"
+        elif math.isfinite(floor):
+            title += f": no turnover below {floor:.3g} Hz"
+        if math.isfinite(floor):  # above it the FT OPD is its noise: no turnover is read there
+            ax.axvspan(floor, f[-1], color="0.85", alpha=0.5, lw=0, label="FT noise floor")
+            title += f" (FT noise above {floor:.3g} Hz)"
         ax.set_title(title, fontsize=9)
         positive = c.psd_opd_m2_hz[b][c.psd_opd_m2_hz[b] > 0]
         if positive.size:

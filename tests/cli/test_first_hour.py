@@ -112,14 +112,15 @@ def test_survey_report_writes_csv_and_json(recording, tmp_path):
     done = prex("survey", str(recording.parent), "--report", str(tmp_path / "s"), "--jobs", "1", "--quiet")
     assert done.returncode == 0, done.stderr
     assert (tmp_path / "s" / "survey.csv").read_text().startswith("path,kind")
-    assert json.loads((tmp_path / "s" / "survey.json").read_text())["summary"]["n_sources"] == 1
+    n_files = len(list(recording.parent.glob("*.npz")))
+    assert json.loads((tmp_path / "s" / "survey.json").read_text())["summary"]["n_sources"] == n_files
 
 
 def test_replay_start_s_cuts_the_data_and_stats_start_s_moves_the_statistics(recording, tmp_path):
-    done = prex("replay", str(recording), "--start-s", "0.5", "--stats-start-s", "1.0", "--json", "--quiet")
+    done = prex("replay", str(recording), "--start-s", "0.2", "--stats-start-s", "2.1", "--json", "--quiet")
     assert done.returncode == 0, done.stderr
     payload = json.loads(done.stdout)
-    assert payload["n_frames"] == 1000 and payload["start_s"] == pytest.approx(1.0)
+    assert payload["n_frames"] == 1150 and payload["start_s"] == pytest.approx(2.1)
 
 
 # --------------------------------------------------------------------------- bad values, up front

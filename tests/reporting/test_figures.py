@@ -232,3 +232,21 @@ def test_time_series_and_wind_history_legends_off_the_data():
     est = WindEstimate(10.0, 30.0, 8.66, 5.0, 0.1, 1.0, "ok")
     history = [(2.0 + k, [est, est], None) for k in range(4)]
     assert_legends_clear_of_data(rendered(rp.wind_history_figure(history, ["U1", "U2"], true_wind=(10.0, 30.0))))
+
+
+def test_an_ft_reference_reads_no_turnover_in_its_noise():
+    """FT OPD = true OPD + white measurement noise: above the noise floor the residual and the
+    FT OPD are the same noise, so a crossing there is chance, not P-REx's turnover."""
+    opd, prex = synthetic_open_loop(seed=5, n=8000)
+    rng = np.random.default_rng(6)
+    ft = opd + rng.normal(0.0, 30e-9, opd.shape)
+    c = rp.compare_prex(ft, opd + rng.normal(0.0, 1e-10, opd.shape), RATE_HZ, BASELINES, "ft")
+    # P-REx here is the truth itself: its residual against the FT is the FT noise only.
+    assert np.all(np.isfinite(c.noise_floor_hz)) and np.all(c.noise_floor_hz < 0.5 * RATE_HZ / 2)
+    assert np.all(~np.isfinite(c.turnover_hz) | (c.turnover_hz <= c.noise_floor_hz))
+    fig = rendered(rp.prex_psd_figure(c))
+    titles = [ax.get_title() for ax in fig.axes if ax.get_visible() and ax.lines]
+    assert all("FT noise above" in t for t in titles)
+    assert "FT noise floor" in [t.get_text() for t in fig.legends[0].get_texts()]
+    truth = rp.compare_prex(opd, prex, RATE_HZ, BASELINES, "true")
+    assert np.all(np.isinf(truth.noise_floor_hz))
