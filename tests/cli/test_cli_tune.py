@@ -70,7 +70,7 @@ def test_bad_configs_name_the_key(tmp_path):
     assert result.returncode == 2 and "atmosphere.r0_m: -1.0 is out of range" in result.stderr
     assert "Traceback" not in result.stderr
     result = prex("tune", "--seconds", "2")
-    assert result.returncode == 2 and "--seconds 2" in result.stderr
+    assert result.returncode == 2 and "argument --seconds: '2' is out of range, allowed [5, inf)" in result.stderr
     result = prex("tune", "--telemetry", str(tmp_path / "absent.npz"), str(tmp_path / "absent2.npz"))
     assert result.returncode == 2 and "absent.npz: no such file" in result.stderr
 
