@@ -111,6 +111,11 @@ def run(args: argparse.Namespace) -> int:
         path = write_hil_report(report_dir, report, configs=configs)
         if not args.json:
             print(f"\nreport: {path}")
+            index = json.loads((path / "summary.json").read_text())
+            for name, entry in index.items():
+                if entry.get("open_loop_figures_in"):
+                    print(f"  {name}/: the open-loop run is identical to {entry['open_loop_figures_in']}'s "
+                          f"(same atmosphere and seed), so are its figures: see {entry['open_loop_figures_in']}/")
     if args.json:
         print(json.dumps(summary, indent=2))
     return 0

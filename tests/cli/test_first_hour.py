@@ -211,3 +211,39 @@ def test_too_few_frames_are_the_reason(recording, tmp_path):
 def test_a_good_recording_has_no_reason(recording):
     payload = json.loads(prex("wind", str(recording), "--json").stdout)
     assert payload["quality"] == "ok" and payload["reason"] is None
+
+
+def test_the_layer_montage_draws_the_tracks_it_reports_inside_its_maps(recording):
+    """The montage of `prex layers --report`: verdict in the title, each layer's track end
+    (r = v dt / pitch) inside every map, the fitted peaks on the tracks' line, legend off the data."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from prex_ctrl.cli.layers_command import analyse_layers
+    from prex_ctrl.reporting.layer_plots import VERDICTS, layer_montage_figure
+
+    report, _, maps, lags = analyse_layers(read_npz(recording))
+    assert report.classification == "single"
+    fig = layer_montage_figure(maps, lags, report, title="U1")
+    FigureCanvasAgg(fig)
+    fig.canvas.draw()
+    assert VERDICTS["single"] in fig._suptitle.get_text()
+    map_axes = [ax for ax in fig.axes if ax.get_visible() and ax.images]
+    assert len(map_axes) == 12
+    for ax in map_axes:
+        ends = [ln for ln in ax.lines if ln.get_marker() == "+"]
+        assert len(ends) == len(report.layers)
+        x0, x1 = ax.get_xlim()
+        y0, y1 = ax.get_ylim()
+        for end in ends:
+            assert x0 < end.get_xdata()[0] < x1 and y0 < end.get_ydata()[0] < y1
+    tracks = [ax for ax in fig.axes if ax.get_visible() and not ax.images and ax.lines and ax.get_legend()][0]
+    line = tracks.lines[0]
+    slope = np.polyfit(line.get_xdata(), line.get_ydata(), 1)[0]
+    dots = [ln for ln in tracks.lines if ln.get_marker() == "o"]
+    assert len(dots) >= 3
+    for dot in dots:
+        assert dot.get_ydata()[0] == pytest.approx(slope * dot.get_xdata()[0], abs=0.3)
+    renderer = fig.canvas.get_renderer()
+    legend = tracks.get_legend().get_window_extent(renderer)
+    for ax in map_axes + [tracks]:
+        assert not legend.overlaps(ax.get_window_extent(renderer))
