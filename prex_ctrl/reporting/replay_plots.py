@@ -364,10 +364,10 @@ def prex_psd_figure(comparison: PrexComparison) -> Figure:
             ax.axvline(t, color="k", ls=":", lw=0.9)
             title += f": turnover {t:.3g} Hz"
         elif math.isfinite(floor):
-            title += f": no turnover below {floor:.3g} Hz"
+            title += ": no turnover"
         if math.isfinite(floor):  # above it the FT OPD is its noise: no turnover is read there
             ax.axvspan(floor, f[-1], color="0.85", alpha=0.5, lw=0, label="FT noise floor")
-            title += f" (FT noise above {floor:.3g} Hz)"
+            title += f"; FT noise above {floor:.3g} Hz"
         ax.set_title(title, fontsize=9)
         positive = c.psd_opd_m2_hz[b][c.psd_opd_m2_hz[b] > 0]
         if positive.size:
