@@ -38,7 +38,13 @@ from prex_ctrl.estimation.spectra import (
 
 __all__ = [
     "PrexComparison",
+    "coherence_figure",
     "compare_prex",
+    "noise_floor_frequency",
+    "prex_psd_figure",
+    "prex_time_series_figure",
+    "reverse_cumulative_figure",
+    "wind_history_figure",
     "format_rms_table",
     "plot_coherence",
     "plot_prex_psd",
@@ -94,6 +100,30 @@ def _band_or_nearest(f: NDArray, values: NDArray, f_lo: float, f_hi: float) -> N
     return np.atleast_1d(values[..., int(np.argmin(np.abs(f - 0.5 * (f_lo + f_hi))))])
 
 
+#: A reference PSD within this factor of its white floor is taken as measurement noise.
+NOISE_FLOOR_FACTOR = 3.0
+
+
+def noise_floor_frequency(f: ArrayLike, psd_ref: ArrayLike) -> float:
+    """Lowest frequency above which a measured OPD's PSD stays at its white noise floor, Hz.
+
+    The floor is the median PSD over the top half-decade below Nyquist (a fringe tracker's
+    white measurement noise; the atmospheric OPD falls as f^-17/3 far below it there). The
+    answer is the frequency after the last bin, smoothed over 9 bins, above
+    :data:`NOISE_FLOOR_FACTOR` times the floor; the top frequency if none reaches it.
+    """
+    fa = np.asarray(f, dtype=float)
+    pa = np.asarray(psd_ref, dtype=float)
+    floor = float(np.median(pa[fa >= fa[-1] / math.sqrt(10.0)]))
+    k = min(9, pa.size)
+    logs = np.pad(np.log(np.maximum(pa, 1e-300)), (k // 2, k - 1 - k // 2), mode="edge")
+    smooth = np.convolve(logs, np.ones(k) / k, mode="valid")
+    above = np.flatnonzero(smooth > math.log(NOISE_FLOOR_FACTOR * floor))
+    if above.size == 0:
+        return float(fa[0])
+    return float(fa[min(above[-1] + 1, fa.size - 1)])
+
+
 def whitened_psd(x: ArrayLike, fs: float, nperseg: int | None = None) -> tuple[NDArray, NDArray]:
     """One-sided PSD of (..., T) series by Welch on their first differences (module docstring).
 
@@ -147,6 +177,10 @@ class PrexComparison:
         Turnover frequency (residual PSD above the OPD's), Hz; NaN when there is none.
     coherence_below_1hz, coherence_1_3hz : ndarray, shape (n_baselines,)
         Mean coherence over (0, 1] Hz and [1, 3] Hz.
+    noise_floor_hz : ndarray, shape (n_baselines,)
+        For a fringe-tracker reference, the frequency above which its OPD is its measurement
+        noise (:func:`noise_floor_frequency`), Hz; the turnover is searched below it (above,
+        the residual and the FT OPD are the same noise and cross at random). Inf for the truth.
     incoherent_level : float
         Coherence of incoherent series, ~1 / (number of Welch segments).
     """
@@ -168,6 +202,7 @@ class PrexComparison:
     coherence_below_1hz: NDArray[np.float64]
     coherence_1_3hz: NDArray[np.float64]
     incoherent_level: float
+    noise_floor_hz: NDArray[np.float64] = field(default_factory=lambda: np.array([]))
 
     def to_dict(self) -> dict:
         """Per-baseline numbers in nm and Hz, JSON-ready lists (NaN stays NaN)."""
@@ -184,6 +219,7 @@ class PrexComparison:
             "turnover_hz": [float(v) for v in self.turnover_hz],
             "coherence_below_1hz": [float(v) for v in self.coherence_below_1hz],
             "coherence_1_3hz": [float(v) for v in self.coherence_1_3hz],
+            "noise_floor_hz": [float(v) for v in self.noise_floor_hz],
         }
 
 
@@ -232,7 +268,10 @@ def compare_prex(
     _, pr = whitened_psd(rt, rate_hz, n)
     _, coh = coherence(np.diff(xt, axis=-1), np.diff(pt, axis=-1), rate_hz, n)
     coh = coh[..., 1:]
-    turnover = np.array([turnover_frequency(f, pr[b], px[b]) for b in range(x.shape[1])])
+    floor = np.array([noise_floor_frequency(f, px[b]) if reference == "ft" else math.inf
+                      for b in range(x.shape[1])])
+    turnover = np.array([turnover_frequency(f, pr[b], px[b], f_max=None if math.isinf(floor[b]) else floor[b])
+                         for b in range(x.shape[1])])
     c_lo = _band_or_nearest(f, coh, 0.0, 1.0)
     c_mid = _band_or_nearest(f, coh, 1.0, 3.0)
     segments = max(1, 2 * (x.shape[0] - 1) // n - 1)  # 50 % overlap
@@ -243,7 +282,7 @@ def compare_prex(
         rms_1hz_m={"opd": rms_above(f, px, RMS_FREQUENCY_HZ), "prex": rms_above(f, pp, RMS_FREQUENCY_HZ),
                    "residual": rms_above(f, pr, RMS_FREQUENCY_HZ)},
         turnover_hz=turnover, coherence_below_1hz=c_lo, coherence_1_3hz=c_mid,
-        incoherent_level=1.0 / segments,
+        incoherent_level=1.0 / segments, noise_floor_hz=floor,
     )
 
 
@@ -286,11 +325,17 @@ def _panels(n: int, width: float = 4.2, height: float = 3.2) -> tuple[Figure, li
     return fig, list(axes[:n])
 
 
+def _figure_legend(fig: Figure, ax) -> None:
+    """One legend for all panels (they draw the same series), below them, never over the data."""
+    handles, labels = ax.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncols=len(handles), fontsize=8)
+
+
 def _ref_label(reference: str) -> str:
     return "true OPD" if reference == "true" else "FT OPD"
 
 
-def plot_prex_psd(comparison: PrexComparison, path: str | PathLike[str]) -> Path:
+def prex_psd_figure(comparison: PrexComparison) -> Figure:
     """PSD of the reference OPD, the P-REx OPD and the residual per baseline, with the f^-17/3 trend.
 
     Perera et al. (2021) figure 11 (there as the square-root PSD with f^-17/6). The trend is
@@ -299,8 +344,7 @@ def plot_prex_psd(comparison: PrexComparison, path: str | PathLike[str]) -> Path
 
     Returns
     -------
-    Path
-        ``path``.
+    matplotlib.figure.Figure
     """
     c = comparison
     fig, axes = _panels(len(c.baselines))
@@ -315,9 +359,15 @@ def plot_prex_psd(comparison: PrexComparison, path: str | PathLike[str]) -> Path
         ax.loglog(hi, piston_trend_17_3(hi, anchor, level), color="k", ls="--", lw=0.9, label="$f^{-17/3}$")
         t = c.turnover_hz[b]
         title = c.baselines[b]
+        floor = c.noise_floor_hz[b] if len(c.noise_floor_hz) else math.inf
         if math.isfinite(t):
             ax.axvline(t, color="k", ls=":", lw=0.9)
-            title += f": turnover {t:.2g} Hz"
+            title += f": turnover {t:.3g} Hz"
+        elif math.isfinite(floor):
+            title += ": no turnover"
+        if math.isfinite(floor):  # above it the FT OPD is its noise: no turnover is read there
+            ax.axvspan(floor, f[-1], color="0.85", alpha=0.5, lw=0, label="FT noise floor")
+            title += f"; FT noise above {floor:.3g} Hz"
         ax.set_title(title, fontsize=9)
         positive = c.psd_opd_m2_hz[b][c.psd_opd_m2_hz[b] > 0]
         if positive.size:
@@ -326,20 +376,19 @@ def plot_prex_psd(comparison: PrexComparison, path: str | PathLike[str]) -> Path
         ax.set_xlabel("frequency (Hz)")
         ax.set_ylabel("PSD (m$^2$/Hz)")
         ax.grid(True, which="both", alpha=0.25)
-    axes[0].legend(fontsize=7, loc="lower left")
+    _figure_legend(fig, axes[0])
     fig.suptitle(f"OPD PSD: P-REx vs {_ref_label(c.reference)} ({c.n_samples / c.rate_hz:.3g} s)", fontsize=10)
-    return _save(fig, path)
+    return fig
 
 
-def plot_reverse_cumulative(comparison: PrexComparison, path: str | PathLike[str]) -> Path:
+def reverse_cumulative_figure(comparison: PrexComparison) -> Figure:
     """Reverse cumulative rms (rms above f) of the OPD, the P-REx OPD and the residual, per baseline.
 
     Perera et al. (2021) figure 12; the values at 1 Hz (the paper's table) are marked.
 
     Returns
     -------
-    Path
-        ``path``.
+    matplotlib.figure.Figure
     """
     c = comparison
     fig, axes = _panels(len(c.baselines))
@@ -349,31 +398,30 @@ def plot_reverse_cumulative(comparison: PrexComparison, path: str | PathLike[str
     for b, ax in enumerate(axes):
         for key, p in series.items():
             curve = reverse_cumulative_rms(f, p[b])
-            ax.loglog(f, curve * 1e9, color=_COLOURS[key], lw=1.0,
-                      label=f"{labels[key]}: {c.rms_1hz_m[key][b] * 1e9:.0f} nm above 1 Hz")
+            ax.loglog(f, curve * 1e9, color=_COLOURS[key], lw=1.0, label=labels[key])
             ax.plot([RMS_FREQUENCY_HZ], [c.rms_1hz_m[key][b] * 1e9], "o", color=_COLOURS[key], ms=3)
         ax.axvline(RMS_FREQUENCY_HZ, color="0.5", ls=":", lw=0.9)
-        ax.set_title(c.baselines[b], fontsize=9)
+        ax.set_title(f"{c.baselines[b]}, above 1 Hz: " + ", ".join(
+            f"{labels[key]} {c.rms_1hz_m[key][b] * 1e9:.0f}" for key in series) + " nm", fontsize=8)
         ax.set_xlabel("frequency f (Hz)")
         ax.set_ylabel("rms above f (nm)")
         ax.grid(True, which="both", alpha=0.25)
-        ax.legend(fontsize=7, loc="lower left")
+    _figure_legend(fig, axes[0])
     fig.suptitle(f"Reverse cumulative rms: P-REx vs {_ref_label(c.reference)}", fontsize=10)
-    return _save(fig, path)
+    return fig
 
 
-def plot_coherence(comparison: PrexComparison, path: str | PathLike[str]) -> Path:
+def coherence_figure(comparison: PrexComparison) -> Figure:
     """Coherence of the P-REx OPD with the reference OPD, every baseline on one axis.
 
     Perera et al. (2021) figure 13, with the incoherent level ~1/K (K Welch segments).
 
     Returns
     -------
-    Path
-        ``path``.
+    matplotlib.figure.Figure
     """
     c = comparison
-    fig = Figure(figsize=(7.5, 4.2), layout="constrained")
+    fig = Figure(figsize=(10.5, 4.2), layout="constrained")
     ax = fig.subplots()
     for b, name in enumerate(c.baselines):
         ax.semilogx(c.f_hz, c.coherence[b], lw=1.0, color=f"C{b % 10}",
@@ -385,14 +433,14 @@ def plot_coherence(comparison: PrexComparison, path: str | PathLike[str]) -> Pat
     ax.set_ylabel("coherence $|P_{xy}|^2 / (P_{xx} P_{yy})$")
     ax.set_title(f"Coherence of the P-REx OPD with the {_ref_label(c.reference)}", fontsize=10)
     ax.grid(True, which="both", alpha=0.25)
-    ax.legend(fontsize=7, loc="lower left")
-    return _save(fig, path)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    return fig
 
 
-def plot_prex_time_series(
+def prex_time_series_figure(
     time_s: ArrayLike, opd_m: ArrayLike, prex_m: ArrayLike, baselines: Sequence[str],
-    path: str | PathLike[str], reference: str = "true", start_s: float | None = None,
-) -> Path:
+    reference: str = "true", start_s: float | None = None,
+) -> Figure:
     """Reference OPD, P-REx OPD and their difference against time, per baseline (figure 1, left).
 
     The P-REx OPD is cumulative from an arbitrary origin, so each series is shown about its
@@ -406,8 +454,6 @@ def plot_prex_time_series(
         Reference and P-REx OPD, m.
     baselines : sequence of str
         Names of the columns.
-    path : str or path-like
-        Output ``.png``.
     reference : str
         ``"true"`` or ``"ft"``.
     start_s : float, optional
@@ -415,7 +461,7 @@ def plot_prex_time_series(
 
     Returns
     -------
-    Path
+    matplotlib.figure.Figure
     """
     t = np.asarray(time_s, dtype=float)
     x = np.asarray(opd_m, dtype=float)
@@ -429,22 +475,21 @@ def plot_prex_time_series(
         r = xb - pb
         ax.plot(t, xb * 1e6, color=_COLOURS["opd"], lw=0.9, label=_ref_label(reference))
         ax.plot(t, pb * 1e6, color=_COLOURS["prex"], lw=0.9, label="P-REx OPD")
-        ax.plot(t, r * 1e6, color=_COLOURS["residual"], lw=0.9,
-                label=f"residual (std {r[sel].std() * 1e9:.0f} nm after {start:.3g} s)")
+        ax.plot(t, r * 1e6, color=_COLOURS["residual"], lw=0.9, label="residual")
         ax.axvline(start, color="0.5", ls=":", lw=0.9)
-        ax.set_title(baselines[b], fontsize=9)
+        ax.set_title(f"{baselines[b]}: residual std {r[sel].std() * 1e9:.0f} nm after {start:.3g} s", fontsize=9)
         ax.set_xlabel("time (s)")
         ax.set_ylabel("OPD about its mean (um)")
         ax.grid(True, alpha=0.25)
-        ax.legend(fontsize=7, loc="upper left")
+    _figure_legend(fig, axes[0])
     fig.suptitle(f"P-REx OPD vs {_ref_label(reference)}", fontsize=10)
-    return _save(fig, path)
+    return fig
 
 
-def plot_wind_history(
+def wind_history_figure(
     history: Sequence[tuple[float, Sequence, object]], telescopes: Sequence[str],
-    path: str | PathLike[str], true_wind: tuple[float, float] | None = None,
-) -> Path:
+    true_wind: tuple[float, float] | None = None,
+) -> Figure:
     """Wind fits against time: speed and direction per telescope, with the filtered state.
 
     Parameters
@@ -456,16 +501,14 @@ def plot_wind_history(
         telescope (drawn in the telescope's colour).
     telescopes : sequence of str
         Telescope names, in the estimates' order.
-    path : str or path-like
-        Output ``.png``.
     true_wind : (speed m/s, direction deg), optional
         The wind of the strongest simulated layer, drawn dashed.
 
     Returns
     -------
-    Path
+    matplotlib.figure.Figure
     """
-    fig = Figure(figsize=(8.0, 5.5), layout="constrained")
+    fig = Figure(figsize=(9.5, 5.5), layout="constrained")
     ax_s, ax_d = fig.subplots(2, 1, sharex=True)
     times = np.array([h[0] for h in history], dtype=float)
     for i, name in enumerate(telescopes):
@@ -501,6 +544,37 @@ def plot_wind_history(
     ax_d.set_xlabel("time of the wind fit (s)")
     for ax in (ax_s, ax_d):
         ax.grid(True, alpha=0.25)
-    ax_s.legend(fontsize=7, ncols=3, loc="best")
+    ax_s.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     ax_s.set_title("Wind fits per telescope (x: quality not ok) and the filtered wind", fontsize=10)
-    return _save(fig, path)
+    return fig
+
+
+def plot_prex_psd(comparison: PrexComparison, path: str | PathLike[str]) -> Path:
+    """:func:`prex_psd_figure` written to ``path`` (``.png``)."""
+    return _save(prex_psd_figure(comparison), path)
+
+
+def plot_reverse_cumulative(comparison: PrexComparison, path: str | PathLike[str]) -> Path:
+    """:func:`reverse_cumulative_figure` written to ``path`` (``.png``)."""
+    return _save(reverse_cumulative_figure(comparison), path)
+
+
+def plot_coherence(comparison: PrexComparison, path: str | PathLike[str]) -> Path:
+    """:func:`coherence_figure` written to ``path`` (``.png``)."""
+    return _save(coherence_figure(comparison), path)
+
+
+def plot_prex_time_series(
+    time_s: ArrayLike, opd_m: ArrayLike, prex_m: ArrayLike, baselines: Sequence[str],
+    path: str | PathLike[str], reference: str = "true", start_s: float | None = None,
+) -> Path:
+    """:func:`prex_time_series_figure` written to ``path`` (``.png``)."""
+    return _save(prex_time_series_figure(time_s, opd_m, prex_m, baselines, reference, start_s), path)
+
+
+def plot_wind_history(
+    history: Sequence[tuple[float, Sequence, object]], telescopes: Sequence[str],
+    path: str | PathLike[str], true_wind: tuple[float, float] | None = None,
+) -> Path:
+    """:func:`wind_history_figure` written to ``path`` (``.png``)."""
+    return _save(wind_history_figure(history, telescopes, true_wind), path)

@@ -95,4 +95,5 @@ def test_a_plant_never_outlives_a_killed_prex_hil():
 def test_a_negative_seed_is_refused_up_front_naming_the_flag():
     result = subprocess.run([sys.executable, "-m", "prex_ctrl.cli", "hil", "--seed", "-1", "--seconds", "5"],
                             capture_output=True, text=True, timeout=120)
-    assert result.returncode == 2 and "--seed -1" in result.stderr and "Traceback" not in result.stderr
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "--seed" in result.stderr and "-1" in result.stderr and ">= 0" in result.stderr, result.stderr
