@@ -20,17 +20,10 @@ import sys
 import numpy as np
 
 from prex_ctrl.estimation.site_wind import site_comparison
-from prex_ctrl.cli.wind_command import pol_slopes_of
 from prex_ctrl.runtime.status import json_safe
-from prex_ctrl.estimation.covariance import covariance_maps
-from prex_ctrl.estimation.layers import (
-    LayerReport,
-    classify_wind,
-    default_layer_lags,
-    detect_layers,
-)
-from prex_ctrl.estimation.subapertures import fully_illuminated_mask, wind_fit_inputs
-from prex_ctrl.estimation.wind_fit import WindEstimate, choose_binning, estimate_wind
+from prex_ctrl.estimation.layers import LayerReport
+from prex_ctrl.estimation.layers.verdict import analyse_telemetry
+from prex_ctrl.estimation.wind_fit import WindEstimate
 
 __all__ = ["analyse_layers", "format_table", "layers_dict", "register", "run"]
 
@@ -89,7 +82,8 @@ def analyse_layers(record, all_subapertures: bool = False) -> tuple[LayerReport,
     -------
     report : LayerReport
     estimate : WindEstimate
-        The single-layer wind with the layer triage (:func:`classify_wind`), fitted as
+        The single-layer wind with the verdict shared with ``prex wind``
+        (:func:`prex_ctrl.estimation.layers.verdict.analyse_telemetry`), fitted as
         ``prex wind`` and ``prex survey`` fit it: every valid subaperture at the centroid of
         its lit part (:func:`prex_ctrl.estimation.subapertures.wind_fit_inputs`).
     maps : ndarray, shape (n_lags, 2N - 1, 2N - 1)
@@ -97,24 +91,7 @@ def analyse_layers(record, all_subapertures: bool = False) -> tuple[LayerReport,
     lags : ndarray of int
         Offsets of the maps, frames (0 first).
     """
-    all_pol = pol = pol_slopes_of(record)
-    mask = record.subap_mask
-    if not all_subapertures:
-        diameter = record.telescope_diameter_m
-        mask = fully_illuminated_mask(mask, diameter, record.central_obstruction_m if diameter else None)
-        pol = np.where(mask, pol, np.nan)
-    rate, pitch = record.frame_rate_hz, record.subap_pitch_m
-    binning = choose_binning(rate, pitch, MAX_SPEED_M_S, None)
-    lags = default_layer_lags(rate, pitch, pol.shape[0], binning=binning, max_speed_m_s=MAX_SPEED_M_S)
-    if len(lags) == 0:
-        raise ValueError(f"{pol.shape[0]} frames ({pol.shape[0] / rate:.3g} s) are too few for any temporal offset")
-    report = detect_layers(pol, mask, rate, pitch, lags, binning=binning, max_speed_m_s=MAX_SPEED_M_S)
-    lags = np.array([lp.lag_frames for lp in report.lags], dtype=np.int64)
-    maps = covariance_maps(pol, mask, lags, binning=binning, dtype=np.float32)
-    # One P-REx wind for prex wind, survey and layers (and so one comparison with the site).
-    geometry = wind_fit_inputs(record.subap_mask, record.telescope_diameter_m or None,
-                               record.central_obstruction_m)
-    estimate = classify_wind(estimate_wind(all_pol, record.subap_mask, rate, pitch, **geometry), report)
+    report, estimate, maps, lags, _ = analyse_telemetry(record, all_subapertures, max_speed_m_s=MAX_SPEED_M_S)
     return report, estimate, maps, lags
 
 

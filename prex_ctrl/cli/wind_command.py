@@ -10,8 +10,8 @@ import sys
 import numpy as np
 
 from prex_ctrl.estimation.pol import pol_slopes_batch
-from prex_ctrl.estimation.subapertures import wind_fit_inputs
-from prex_ctrl.estimation.wind_fit import WindEstimate, estimate_wind
+from prex_ctrl.estimation.layers.verdict import analyse_telemetry
+from prex_ctrl.estimation.wind_fit import WindEstimate
 from prex_ctrl.runtime.status import json_safe
 
 
@@ -85,16 +85,13 @@ def run(args: argparse.Namespace) -> int:
 
     source = read_telemetry_source(args.file)
     record = source.record
-    pol = pol_slopes_of(record)
+    n_frames = (record.pol_slopes if record.pol_slopes is not None else record.residual_slopes).shape[0]
     first = int(round(args.start_s * record.frame_rate_hz))
-    if not 0 <= first < pol.shape[0]:
-        raise ValueError(f"--start-s {args.start_s}: outside the {pol.shape[0] / record.frame_rate_hz:.3g} s recorded")
-    last = pol.shape[0] if args.duration_s is None else first + int(round(args.duration_s * record.frame_rate_hz))
-    geometry = wind_fit_inputs(record.subap_mask, record.telescope_diameter_m, record.central_obstruction_m,
-                               on_grid=args.on_grid)
-    estimate = estimate_wind(
-        pol[first:last], record.subap_mask, record.frame_rate_hz, record.subap_pitch_m, **geometry,
-    )
+    if not 0 <= first < n_frames:
+        raise ValueError(f"--start-s {args.start_s}: outside the {n_frames / record.frame_rate_hz:.3g} s recorded")
+    last = n_frames if args.duration_s is None else first + int(round(args.duration_s * record.frame_rate_hz))
+    # The verdict prex layers gives the same data: the wind fit judged with the layer profile.
+    _, estimate, _, _, _ = analyse_telemetry(record, on_grid=args.on_grid, frames=slice(first, last))
     print(wind_json(estimate, args.file) if args.json else format_table(estimate, args.file))
     if args.write_aot:
         from prex_ctrl.reporting.aot_estimates import write_estimate_aot

@@ -68,6 +68,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from prex_ctrl.estimation.covariance import batch_maps, check_lags, lag_grid
+from prex_ctrl.estimation.layers.joint_fit import fit_layers_jointly
 from prex_ctrl.estimation.layers.deblend import deblend_layers, nuisance_peaks, peak_template
 from prex_ctrl.estimation.layers.peaks import PeakPool, find_peaks
 from prex_ctrl.estimation.layers.report import CLASS_NONE, LagPeaks, LayerReport
@@ -141,6 +142,7 @@ def detect_layers_from_maps(
     dominant_share: float = 0.6,
     second_ratio: float = 0.5,
     min_dominant_strength: float = 0.6,
+    joint_fit: bool = True,
 ) -> LayerReport:
     """Layers, their winds and strengths from covariance maps (module docstring).
 
@@ -186,6 +188,10 @@ def detect_layers_from_maps(
         Each peak contributes a (2 h + 1)^2 window to its fit.
     dominant_share, second_ratio, min_dominant_strength : float
         Triage thresholds (module docstring).
+    joint_fit : bool
+        Take the layers from the joint model fit of all maps
+        (:func:`prex_ctrl.estimation.layers.joint_fit.fit_layers_jointly`, step 5b; needs a
+        dt = 0 map), the tracked ones only where it finds none.
 
     Returns
     -------
@@ -212,6 +218,7 @@ def detect_layers_from_maps(
     dts = lags / frame_rate_hz
 
     # Step 2: peaks per offset on the reliable part of each map.
+    raw_images = images
     images, rel = _reliable(images, pairs, min_pair_fraction)
     pool = find_peaks(images, rel, moving_lags, dts, reference, min_peak_fraction, n_sigma)
 
@@ -234,6 +241,12 @@ def detect_layers_from_maps(
 
     # Step 5: velocities, errors and strengths, strongest first.
     layers, order = _measure_layers(tracks, fits, pool, dts, reference, pitch_m)
+    # Step 5b: the joint model fit of every map at once replaces the tracked layers.
+    if joint_fit and np.any(lags == 0):
+        joint = fit_layers_jointly(raw_images, pairs, lags, frame_rate_hz, pitch_m, reference,
+                                   min_pair_fraction=min_pair_fraction)
+        if joint.layers:
+            layers, order = _joint_layers(joint, layers, order, images, dts, pitch_m)
     # Step 6 again, with the deblended winds.
     static = static_layer(pool.per_lag, moving_lags, dts,
                           [(l["vx_m_s"] / pitch_m, l["vy_m_s"] / pitch_m) for l in layers], reference,
@@ -327,6 +340,34 @@ def _measure_layers(tracks, fits, pool: PeakPool, dts, reference, pitch_m) -> tu
     return layers, order
 
 
+def _joint_layers(joint, tracked, order, images, dts, pitch_m) -> tuple[list[dict], dict]:
+    """Step 5b: the joint fit's layers as layer records, and the tracks re-ranked to them.
+
+    A track takes the rank of the joint layer nearest in velocity (within 20 % of its speed),
+    else -1 (its per-offset peaks are then shown as unexplained).  ``n_lags_seen`` is the
+    matched track's (offsets where its peak was fitted on its own), else the number of offsets
+    at which the layer's peak is on the reliable map.
+    """
+    centre = (images.shape[1] - 1) // 2
+    layers = []
+    for layer in joint.layers:
+        ux, uy = layer["vx_m_s"] / pitch_m, layer["vy_m_s"] / pitch_m
+        seen = 0
+        for image, dt in zip(images, dts):
+            r, c = round(uy * dt) + centre, round(ux * dt) + centre
+            seen += bool(dt > 0 and 0 <= r < image.shape[0] and 0 <= c < image.shape[1] and np.isfinite(image[r, c]))
+        layers.append({**layer, "n_lags_seen": int(seen)})
+    rank = {}
+    for track, k in order.items():
+        t = tracked[k]
+        gaps = [math.hypot(t["vx_m_s"] - l["vx_m_s"], t["vy_m_s"] - l["vy_m_s"]) for l in layers]
+        best = int(np.argmin(gaps))
+        rank[track] = best if gaps[best] <= 0.2 * max(t["speed_m_s"], 1e-9) else -1
+        if rank[track] >= 0:  # its peak was fitted on its own there
+            layers[best]["n_lags_seen"] = t["n_lags_seen"]
+    return layers, rank
+
+
 def _lag_records(lags, dts, pool: PeakPool, assigned, order, static, fits, n_tracks, reference) -> tuple[LagPeaks, ...]:
     """Per-offset records for plots: each peak tagged with its layer's rank, -2 static, -1 none."""
     records = []
@@ -346,7 +387,7 @@ def _lag_records(lags, dts, pool: PeakPool, assigned, order, static, fits, n_tra
                 tags.append(-1)
         fitted = tuple(
             (order[k], float(r[1]), float(r[2]), float(r[5] / reference))
-            for k in range(n_tracks) for r in fits[k] if r[0] == li
+            for k in range(n_tracks) for r in fits[k] if r[0] == li and order[k] >= 0
         )
         records.append(LagPeaks(
             int(lag), float(dts[li]), tuple(pool.x[sel].tolist()), tuple(pool.y[sel].tolist()),

@@ -36,10 +36,9 @@ the dominant one.
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 from prex_ctrl.estimation.layers.report import CLASS_MULTIPLE, CLASS_NONE, CLASS_SINGLE, LayerReport
-from prex_ctrl.estimation.wind_fit import QUALITY_MULTIPLE_LAYERS, QUALITY_OK, WindEstimate
+from prex_ctrl.estimation.wind_fit import WindEstimate
 
 __all__ = ["classify_wind", "relative_strengths", "triage"]
 
@@ -81,18 +80,13 @@ def triage(layers: list[dict], static: dict | None, total: float, dominant_share
 
 
 def classify_wind(estimate: WindEstimate, report: LayerReport, agreement: float = 0.2) -> WindEstimate:
-    """The wind verdict with the layer triage: quality and ``layers`` from ``report``.
+    """The wind with the shared verdict (:func:`prex_ctrl.estimation.layers.verdict.judge`).
 
-    - "multiple" turns a usable verdict ("ok") into "multiple strong
-      layers" (P-REx's single-layer assumption fails, paper sec. 4.2);
-    - "single" turns "multiple strong layers" back into "ok" when the
-      estimate's velocity is the dominant layer's (within ``agreement``
-      of its speed or 3 sigma): the tracked, deblended layers decide
-      whether a rival peak of the single-wind fit was a layer;
-    - unusable verdicts (no velocity) stay as they are.
-
-    ``layers`` becomes the report's (a superset of the ``prex wind --json``
-    keys) whenever it found any.  The velocity itself is not changed.
+    "ok" only when the profile is "single", the wind fit's peak behaves as one frozen layer's
+    across the offsets and its velocity is the dominant layer's (within ``agreement`` of its
+    speed or 3 sigma); a usable wind otherwise becomes "multiple strong layers".  Unusable
+    verdicts (no velocity) stay as they are; the velocity itself is not changed.  ``layers``
+    becomes the report's whenever it found any.
 
     Parameters
     ----------
@@ -108,15 +102,6 @@ def classify_wind(estimate: WindEstimate, report: LayerReport, agreement: float 
     WindEstimate
         A new estimate (the inputs are frozen).
     """
-    quality = estimate.quality
-    if quality in (QUALITY_OK, QUALITY_MULTIPLE_LAYERS) and report.layers:
-        if report.classification == CLASS_MULTIPLE:
-            quality = QUALITY_MULTIPLE_LAYERS
-        elif report.classification == CLASS_SINGLE and quality == QUALITY_MULTIPLE_LAYERS:
-            top = report.layers[0]
-            diff = math.hypot(estimate.vx_m_s - top["vx_m_s"], estimate.vy_m_s - top["vy_m_s"])
-            sigma = math.hypot(estimate.speed_err_m_s, top["speed_err_m_s"])
-            if diff <= max(agreement * top["speed_m_s"], 3.0 * sigma):
-                quality = QUALITY_OK
-    layers = [dict(layer) for layer in report.layers] if report.layers else estimate.layers
-    return replace(estimate, quality=quality, layers=layers)
+    from prex_ctrl.estimation.layers.verdict import apply_verdict, judge
+
+    return apply_verdict(estimate, report, judge(estimate, report, agreement))[0]
