@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 from typing import Literal
 
+from prex_ctrl.estimation.layer_prediction import QUALITY_LAYERS_RESOLVED
 from prex_ctrl.estimation.wind_fit import QUALITY_OK, WindEstimate
 from prex_ctrl.estimation.wind_kalman import WindState
 from prex_ctrl.validation import integer_at_least, positive_finite
@@ -241,7 +242,9 @@ class TweeterGate:
         The checks, in order; the first that fails gives the reason:
 
         1. a wind estimate exists (``quality`` not None), else :data:`REASON_NO_ESTIMATE`;
-        2. its quality is ``"ok"`` (a single dominant layer with a clean peak), else the
+        2. its quality is ``"ok"`` (a single dominant layer with a clean peak) or
+           ``"layers resolved"`` (several layers, and a layer model that predicts the piston
+           through all of them, :mod:`prex_ctrl.estimation.layer_prediction`), else the
            quality string itself (``"multiple strong layers"``, ``"no peak"``, ...);
         3. the Kalman filter is initialised (``wind_state`` not None), else
            :data:`REASON_NOT_INITIALISED`;
@@ -277,7 +280,7 @@ class TweeterGate:
         if quality is None:
             return False, REASON_NO_ESTIMATE
         q = quality.quality if isinstance(quality, WindEstimate) else quality
-        if q != QUALITY_OK:
+        if q not in (QUALITY_OK, QUALITY_LAYERS_RESOLVED):
             return False, str(q)
         if wind_state is None:
             return False, REASON_NOT_INITIALISED

@@ -44,6 +44,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from prex_ctrl.validation import integer_at_least, non_negative_finite, positive_finite
+from prex_ctrl.estimation.layer_prediction import (
+    QUALITY_LAYERS_RESOLVED,
+    LayerModel,
+    layer_rate_weights,
+    predict_rates,
+)
+from prex_ctrl.estimation.layers import CLASS_MULTIPLE, detect_layers
+from prex_ctrl.estimation.layers.slope_covariance import DEFAULT_OUTER_SCALE_M
 from prex_ctrl.estimation.piston import PistonPredictor
 from prex_ctrl.estimation.pol import PolSlopeReconstructor
 from prex_ctrl.estimation.wind_fit import QUALITY_OK, WindEstimate
@@ -169,6 +177,21 @@ class PrexPipeline:
         :attr:`fit_waits_s`, the latest ones; None keeps all (a finite run that reports them).
         A loop that runs for hours needs a bound: an update of 4 telescopes with its lag fits
         holds ~30 kB.
+    layer_window_s : float or None, default 8.0
+        POL data of every telescope, pooled, that the layer profile is fitted on, s; None or 0
+        turns the multi-layer stage off.  The stage runs only while the single-layer wind is
+        not "ok" (every ``layer_every_s``): the joint layer fit
+        (:func:`~prex_ctrl.estimation.layers.detect_layers`), then the linear predictor of the
+        piston rate through all layers (:mod:`prex_ctrl.estimation.layer_prediction`) from the
+        POL slopes at ``layer_delays_s``.  When the predictor explains at least
+        ``layer_min_explained`` of the rate's variance (in the model) the verdict is "layers
+        resolved" and the pistons come from it; otherwise the single-wind path stays.
+    layer_every_s : float, default 4.0
+        Interval between layer fits, s.
+    layer_delays_s : tuple of float
+        Delays of the slope frames the multi-layer predictor uses, s (rounded to frames).
+    layer_min_explained : float, default 0.9
+        Explained fraction the layer model must reach to act.
     lead_frames : float, default 0
         Prediction horizon ``L`` of the output pistons, AO frames: ``P[n] + L dP[n]`` (a linear
         extrapolation of frozen flow) to make up for the latency between the AO frame and the
@@ -202,6 +225,10 @@ class PrexPipeline:
         fit_runner: str = "inline",
         fit_runner_options: dict | None = None,
         fit_history_limit: int | None = None,
+        layer_window_s: float | None = 8.0,
+        layer_every_s: float = 4.0,
+        layer_delays_s: tuple[float, ...] = tuple(np.linspace(0.0, 1.0, 11)),
+        layer_min_explained: float = 0.9,
     ) -> None:
         self._n_tel = integer_at_least(n_telescopes, "n_telescopes", 1)
         mask = np.asarray(subap_mask)
@@ -247,6 +274,16 @@ class PrexPipeline:
         task = WindFitTask(self._n_tel, self._window, self._window + self._delay + 1, self._mask,
                            self._analysis, self._rate, self._pitch, dict(self._wind_options))
         self._runner = make_fit_runner(fit_runner, task, **(fit_runner_options or {}))
+        # Multi-layer stage: a longer ring of POL frames, the layer model and its predictor.
+        self._layer_frames = (0 if layer_window_s is None
+                              else int(round(non_negative_finite(layer_window_s, "layer_window_s", "s") * self._rate)))
+        self._layer_every = max(int(round(positive_finite(layer_every_s, "layer_every_s", "s") * self._rate)), 1)
+        self._layer_delays = np.unique(np.round(np.asarray(layer_delays_s, dtype=float) * self._rate).astype(np.int64))
+        if self._layer_delays.size == 0 or self._layer_delays[0] < 0:
+            raise ValueError(f"layer_delays_s: expected delays >= 0 s, got {layer_delays_s!r}")
+        self._layer_min_explained = float(layer_min_explained)
+        slots = max(self._layer_frames, int(self._layer_delays[-1]) + 1) if self._layer_frames else 0
+        self._layer_ring = np.full((self._n_tel, slots, 2 * v), np.nan)
         self.reset()
 
     # ------------------------------------------------------------------ properties
@@ -347,6 +384,12 @@ class PrexPipeline:
         self._fit_count = 0
         self._longest_fit_wait = 0.0
         self._predictor.reset()
+        self._layer_ring[:] = np.nan
+        self._since_layers = 0
+        self._layer_weights: NDArray[np.float64] | None = None
+        self._layer_report = None
+        self._layer_explained = math.nan
+        self._layer_state: WindState | None = None
 
     def close(self) -> None:
         """Stop the fit runner's worker, if any (the pipeline cannot fit afterwards)."""
@@ -388,8 +431,13 @@ class PrexPipeline:
         # One compiled call instead of ~10 numpy ones: the loop wakes from a sleep for every frame,
         # and after a wake-up each interpreted call is slower than warm; the POL goes straight
         # into this frame's slot of the fit's ring.
-        self._pol.step(res.reshape(nt, 2 * n * n), cmd, ring[:, count % ring.shape[1], :], tt)
+        slot = ring[:, count % ring.shape[1], :]
+        self._pol.step(res.reshape(nt, 2 * n * n), cmd, slot, tt)
+        layers_on = self._layer_ring.shape[1] > 0
+        if layers_on:
+            self._layer_ring[:, count % self._layer_ring.shape[1], :] = slot
         self._count = count + 1
+        self._since_layers += 1
         self._since_fit += 1
         if self._count >= self._window and self._since_fit >= self._every:
             self._since_fit = 0
@@ -400,13 +448,80 @@ class PrexPipeline:
             self._pending = None
             self._apply_fit(self._runner.collect(ticket), window_end_s)
             fitted = True
-        pistons = self._predictor.update(tt, self._wind)
+        if (layers_on and self._count >= self._layer_frames and self._since_layers >= self._layer_every
+                and self._quality is not None and self._quality != QUALITY_OK):
+            self._since_layers = 0
+            self._update_layers(float(time_s))
+            fitted = True
+        quality, state = self._quality, self._state
+        rates = self._layer_rates() if quality != QUALITY_OK else None
+        if rates is not None:
+            quality, state = QUALITY_LAYERS_RESOLVED, self._layer_state
+            pistons = self._predictor.update_rates(rates)
+        else:
+            pistons = self._predictor.update(tt, self._wind)
         if self._lead:
             pistons = pistons + self._lead * self._predictor.last_increment
         else:
             pistons = pistons.copy()
-        return PrexOutput(pistons, self._quality, self._state, tt.copy(), self._wind.copy(),
-                          fitted, float(time_s))
+        return PrexOutput(pistons, quality, state, tt.copy(), self._wind.copy(), fitted, float(time_s))
+
+    @property
+    def layer_report(self):
+        """The latest pooled layer profile of the multi-layer stage (None before the first)."""
+        return self._layer_report
+
+    @property
+    def layer_explained(self) -> float:
+        """Explained fraction of the piston rate of the latest layer model (NaN before the first)."""
+        return self._layer_explained
+
+    def _layer_rates(self) -> NDArray[np.float64] | None:
+        """The multi-layer predictor's piston rates of this frame, m/s, or None when it does not act."""
+        if self._layer_weights is None or self._count <= self._layer_delays[-1]:
+            return None
+        slots = (self._count - 1 - self._layer_delays) % self._layer_ring.shape[1]
+        history = self._layer_ring[:, slots, :].reshape(self._n_tel, slots.size, 2, self._v)
+        rates = predict_rates(self._layer_weights, history)
+        return rates if np.all(np.isfinite(rates)) else None
+
+    def _update_layers(self, now: float) -> None:
+        """Fit the layer profile on the pooled window and rebuild the multi-layer predictor."""
+        t0 = time.perf_counter()
+        length = self._layer_frames
+        order = (np.arange(self._count - length, self._count)) % self._layer_ring.shape[1]
+        iy, ix = np.nonzero(self._mask)
+        keep = self._analysis[iy, ix]
+        grids = []
+        for i in range(self._n_tel):
+            g = np.full((length, 2, self._n, self._n), np.nan)
+            flat = self._layer_ring[i, order]
+            g[:, 0, iy[keep], ix[keep]] = flat[:, : self._v][:, keep]
+            g[:, 1, iy[keep], ix[keep]] = flat[:, self._v :][:, keep]
+            grids.append(g)
+        report = detect_layers(grids, self._analysis, self._rate, self._pitch)
+        self._layer_report = report
+        self._layer_weights, self._layer_explained, self._layer_state = None, math.nan, None
+        if report.classification != CLASS_MULTIPLE or len(report.layers) < 2:
+            return
+        noise = max(report.zero_lag_variance - report.reference_variance, 0.0)
+        outer = report.layers[0].get("outer_scale_m", DEFAULT_OUTER_SCALE_M)
+        model = LayerModel.from_layers(report.layers, report.reference_variance, noise, outer)
+        weights, explained = layer_rate_weights(model, self._mask, self._pitch, self._layer_delays, self._rate)
+        self._layer_explained = explained
+        if not explained >= self._layer_min_explained:
+            return
+        self._layer_weights = weights
+        # One accepted "state" per model update for the gate, carrying the worst layer's variance.
+        var = max(max(l["vx_err_m_s"], l["vy_err_m_s"]) ** 2 for l in report.layers if "vx_err_m_s" in l) \
+            if all("vx_err_m_s" in l for l in report.layers) else 0.0
+        top = report.layers[0]
+        self._layer_state = WindState(
+            vx=top["vx_m_s"], vy=top["vy_m_s"], speed=top["speed_m_s"], direction_deg=top["direction_deg"],
+            covariance=np.eye(2) * var, accepted=True, rejected_count=0, layer_change=False, time_s=now,
+            consecutive_rejected=0,
+        )
+        self._fit_durations.append(time.perf_counter() - t0)
 
     def _apply_fit(self, result: FitResult, now: float) -> None:
         """Kalman-filter the fit of the window ending at time ``now`` (s) into the wind."""

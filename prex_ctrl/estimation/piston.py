@@ -268,6 +268,21 @@ class PistonPredictor:
         self._frames += 1
         return self._piston_out
 
+    def update_rates(self, rates: ArrayLike) -> NDArray[np.float64]:
+        """Advance one frame from piston rates ``dP/dt`` per telescope, m/s, instead of tip/tilt and wind.
+
+        ``P_i[n] = a P_i[n-1] + rate_i dt``: the multi-layer predictor
+        (:mod:`prex_ctrl.estimation.layer_prediction`) gives the rate through all layers at once.
+        Returns what :meth:`update` returns; a non-finite rate raises ValueError and leaves the state.
+        """
+        r = np.asarray(rates, dtype=np.float64)
+        if r.shape != (self._n,) or not np.all(np.isfinite(r)):
+            raise ValueError(f"rates must be finite with shape ({self._n},) m/s; the predictor state is unchanged")
+        self._increment[:] = r * self._dt
+        self._piston[:] = self._a * self._piston + self._increment
+        self._frames += 1
+        return self._piston_out
+
     def reset(self, piston: ArrayLike | None = None) -> None:
         """Zero the cumulative pistons (or set them to ``piston``, shape (n_telescopes,), m)."""
         if piston is None:

@@ -19,7 +19,8 @@ of outer scale L0,
     |H_x(f)|^2 = (2 sin(pi f_x pitch) / pitch)^2 sinc^2(f_y pitch),              (2)
 
 (H_x: the difference of the wavefront across the subaperture over its width, averaged along y;
-Fried 1977; the map builder's x/y average, :mod:`prex_ctrl.estimation.covariance.batch`).  The
+the map builder's x/y average, :mod:`prex_ctrl.estimation.covariance.batch`;
+:mod:`prex_ctrl.estimation.layers.slope_covariance` computes it).  The
 shape depends only on pitch / L0; r0 goes into the a_k.
 
 Fit
@@ -53,64 +54,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from functools import lru_cache
-
 import numpy as np
 from numpy.typing import NDArray
-from scipy.ndimage import map_coordinates, spline_filter
+from scipy.ndimage import map_coordinates
+
+from prex_ctrl.estimation.layers.slope_covariance import DEFAULT_OUTER_SCALE_M, slope_covariance
 from scipy.optimize import least_squares
 
 __all__ = ["JointLayerFit", "fit_layers_jointly", "slope_covariance_shape"]
 
-#: Fine-grid samples per subaperture of the theoretical shape (2).
-_OVERSAMPLE = 4
-#: Largest FFT grid of the shape, samples per side.
-_MAX_GRID = 2048
 #: Outer scales tried for the shape, m (:func:`fit_outer_scale`).
 OUTER_SCALES_M = (4.0, 6.0, 9.0, 13.0, 19.0, 27.0, 40.0, 60.0, 100.0)
-#: Default outer scale of the shape, m (Paranal median ~22-25 m).
-DEFAULT_OUTER_SCALE_M = 25.0
-
-
-@lru_cache(maxsize=8)
-def _shape_grid(pitch_m: float, outer_scale_m: float, half_extent_subaps: int) -> tuple[NDArray, int]:
-    """Spline-prefiltered K of (2) on a grid of 1/_OVERSAMPLE subaperture, and its centre index."""
-    h = pitch_m / _OVERSAMPLE
-    # A grid several outer scales wide: the FFT's periodic images then do not reach the maps.
-    n = int(2 ** math.ceil(math.log2(max(6 * outer_scale_m, 4 * half_extent_subaps * pitch_m) / h)))
-    n = min(n, _MAX_GRID)
-    f = np.fft.fftfreq(n, h)
-    fx, fy = f[None, :], f[:, None]
-    psd = (fx**2 + fy**2 + outer_scale_m**-2) ** (-11.0 / 6.0)
-    psd[0, 0] = 0.0
-    hx = (2.0 * np.sin(np.pi * fx * pitch_m) / pitch_m) ** 2 * np.sinc(fy * pitch_m) ** 2
-    hy = (2.0 * np.sin(np.pi * fy * pitch_m) / pitch_m) ** 2 * np.sinc(fx * pitch_m) ** 2
-    cov = np.fft.fftshift(np.real(np.fft.ifft2(psd * (hx + hy) / 2.0)))
-    c = n // 2
-    m = half_extent_subaps * _OVERSAMPLE
-    cut = cov[c - m : c + m + 1, c - m : c + m + 1] / cov[c, c]
-    return spline_filter(cut, order=3), m
 
 
 def slope_covariance_shape(dx_subaps, dy_subaps, pitch_m: float,
                            outer_scale_m: float = DEFAULT_OUTER_SCALE_M) -> NDArray[np.float64]:
-    """K(d) of eq. (2): the single-layer slope covariance at separations (dx, dy), subapertures, K(0) = 1.
-
-    Parameters
-    ----------
-    dx_subaps, dy_subaps : array_like
-        Separations along x and y, subapertures (same shape); zero beyond 12 subapertures.
-    pitch_m : float
-        Subaperture side, m.
-    outer_scale_m : float
-        Von Karman outer scale L0, m.
-    """
-    grid, m = _shape_grid(float(pitch_m), float(outer_scale_m), 12)
-    x = np.asarray(dx_subaps, dtype=float) * _OVERSAMPLE + m
-    y = np.asarray(dy_subaps, dtype=float) * _OVERSAMPLE + m
-    out = map_coordinates(grid, np.vstack([y.ravel(), x.ravel()]), order=3, mode="constant", cval=0.0,
-                          prefilter=False)
-    return out.reshape(np.shape(x))
+    """K(d) of eq. (2): the x/y-averaged single-layer slope covariance at (dx, dy) subapertures, K(0) = 1."""
+    return slope_covariance("mean", dx_subaps, dy_subaps, pitch_m, outer_scale_m)
 
 
 def fit_outer_scale(problem: "_Problem", scales=OUTER_SCALES_M) -> float:
@@ -446,6 +406,7 @@ def fit_layers_jointly(
                 "strength": float(best_coef[j]) / reference_variance,
                 "relative_strength": float(best_coef[j]) / total if total > 0 else math.nan,
                 "travel_subaps": math.hypot(ux, uy) * longest,
+                "outer_scale_m": float(outer_scale_m),
             })
         layers.sort(key=lambda layer: -layer["strength"])
     explained = 1.0 - best_rss / rss0 if rss0 > 0 else math.nan

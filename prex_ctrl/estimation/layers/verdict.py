@@ -32,6 +32,7 @@ __all__ = [
     "MAX_WIDTH_RATIO",
     "SINGLE_MIN_STRENGTH",
     "Verdict",
+    "analyse_slopes",
     "analyse_telemetry",
     "judge",
     "single_layer_checks",
@@ -218,26 +219,35 @@ def analyse_telemetry(record, all_subapertures: bool = False, on_grid: bool = Fa
         Their offsets, frames (0 first).
     verdict : Verdict
     """
+    from prex_ctrl.estimation.pol import pol_slopes_batch
+
+    if record.pol_slopes is not None:
+        pol = record.pol_slopes
+    else:
+        pol = pol_slopes_batch(record.residual_slopes, record.dm_commands, record.interaction_matrix,
+                               record.subap_mask, record.loop_delay_frames)
+    if frames is not None:
+        pol = pol[frames]
+    return analyse_slopes(pol, record.subap_mask, record.frame_rate_hz, record.subap_pitch_m,
+                          record.telescope_diameter_m or None, record.central_obstruction_m,
+                          all_subapertures=all_subapertures, on_grid=on_grid, max_speed_m_s=max_speed_m_s)
+
+
+def analyse_slopes(pol_slopes, subap_mask, frame_rate_hz: float, pitch_m: float, diameter_m: float | None,
+                   obstruction_m: float | None, *, all_subapertures: bool = False, on_grid: bool = False,
+                   max_speed_m_s: float = 25.0):
+    """:func:`analyse_telemetry` on POL slopes (T, 2, N, N), m/m, of a pupil of ``diameter_m`` (None: unknown)."""
     from prex_ctrl.estimation.covariance import covariance_maps
     from prex_ctrl.estimation.layers.detection import default_layer_lags, detect_layers
-    from prex_ctrl.estimation.pol import pol_slopes_batch
     from prex_ctrl.estimation.subapertures import fully_illuminated_mask, wind_fit_inputs
     from prex_ctrl.estimation.wind_fit import choose_binning, estimate_wind
 
-    if record.pol_slopes is not None:
-        all_pol = record.pol_slopes
-    else:
-        all_pol = pol_slopes_batch(record.residual_slopes, record.dm_commands, record.interaction_matrix,
-                                   record.subap_mask, record.loop_delay_frames)
-    if frames is not None:
-        all_pol = all_pol[frames]
-    pol = all_pol
-    mask = record.subap_mask
+    all_pol = pol = np.asarray(pol_slopes)
+    full_mask = mask = np.asarray(subap_mask, dtype=bool)
     if not all_subapertures:
-        diameter = record.telescope_diameter_m
-        mask = fully_illuminated_mask(mask, diameter, record.central_obstruction_m if diameter else None)
+        mask = fully_illuminated_mask(mask, diameter_m, obstruction_m if diameter_m else None)
         pol = np.where(mask, pol, np.nan)
-    rate, pitch = record.frame_rate_hz, record.subap_pitch_m
+    rate, pitch = frame_rate_hz, pitch_m
     binning = choose_binning(rate, pitch, max_speed_m_s, None)
     lags = default_layer_lags(rate, pitch, pol.shape[0], binning=binning, max_speed_m_s=max_speed_m_s)
     if len(lags) == 0:
@@ -245,9 +255,8 @@ def analyse_telemetry(record, all_subapertures: bool = False, on_grid: bool = Fa
     report = detect_layers(pol, mask, rate, pitch, lags, binning=binning, max_speed_m_s=max_speed_m_s)
     lags = np.array([lp.lag_frames for lp in report.lags], dtype=np.int64)
     maps = covariance_maps(pol, mask, lags, binning=binning, dtype=np.float32)
-    geometry = wind_fit_inputs(record.subap_mask, record.telescope_diameter_m or None,
-                               record.central_obstruction_m, on_grid=on_grid)
-    estimate = estimate_wind(all_pol, record.subap_mask, rate, pitch, **geometry)
+    geometry = wind_fit_inputs(full_mask, diameter_m, obstruction_m, on_grid=on_grid)
+    estimate = estimate_wind(all_pol, full_mask, rate, pitch, **geometry)
     verdict = judge(estimate, report)
     estimate, report = apply_verdict(estimate, report, verdict)
     return report, estimate, maps, lags, verdict
