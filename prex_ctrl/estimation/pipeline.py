@@ -25,6 +25,12 @@ reconstructor's ring of ``(k, n_tel, A)``, the POL ring stores only the valid su
 ``(T, 2, N, N)`` grids the wind fit wants are built only when it runs (amortised, see
 :attr:`PrexPipeline.last_fit_s`).
 
+Several strong layers (the single-wind verdict not ``"ok"``): every ``layer_every_s`` the layer profile of
+the last ``layer_window_s`` of all telescopes, pooled, is fitted (:func:`~prex_ctrl.estimation.layers.detect_layers`)
+and the linear predictor of the piston rate through every layer is built from it
+(:mod:`~prex_ctrl.estimation.layer_prediction`); when it explains at least ``layer_min_explained`` of the rate
+(in the model) the verdict is ``"layers resolved"`` and ``P_i[n] = P_i[n-1] + r_i[n] dt`` with its rates.
+
 The verdict handed to the controller's gate (:class:`PrexOutput`) aggregates the telescopes:
 ``quality`` is ``"ok"`` when more than half of the telescopes' latest fits are ``"ok"`` (the
 ground layer is common to the array: a real second layer shows on every telescope, while a 2-s

@@ -70,13 +70,14 @@ def model_maps(layers, lags, n=9, noise=0.01, seed=0, constant=-0.02):
 LAGS = np.r_[0, np.arange(28, 241, 20)]
 
 
-def test_theory_shape_is_normalised_symmetric_and_elongated_along_the_slope():
+def test_theory_shape_is_normalised_symmetric_and_transverse_wider():
     assert slope_covariance("mean", 0.0, 0.0, PITCH) == pytest.approx(1.0, abs=1e-6)
     d = np.array([1.0, 2.0, 3.0])
     np.testing.assert_allclose(slope_covariance("xx", d, 0 * d, PITCH), slope_covariance("xx", -d, 0 * d, PITCH))
     np.testing.assert_allclose(slope_covariance("xx", d, 0 * d, PITCH), slope_covariance("yy", 0 * d, d, PITCH))
-    # x slopes correlate further along x than across (the gradient's longitudinal covariance).
-    assert slope_covariance("xx", 2.0, 0.0, PITCH) > slope_covariance("xx", 0.0, 2.0, PITCH)
+    # Kolmogorov gradients: the x slopes correlate further across x (transverse) than along it
+    # (longitudinal), whose covariance falls off faster (Fried 1977).
+    assert slope_covariance("xx", 0.0, 2.0, PITCH) > 5 * slope_covariance("xx", 2.0, 0.0, PITCH)
     assert slope_covariance("xy", 1.0, 0.0, PITCH) == pytest.approx(0.0, abs=1e-9)
     assert slope_covariance("xy", 1.0, 1.0, PITCH) > 0
     with pytest.raises(ValueError, match="component"):

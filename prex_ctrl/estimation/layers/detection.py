@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 from numba import njit
@@ -245,8 +246,12 @@ def detect_layers_from_maps(
     if joint_fit and np.any(lags == 0):
         joint = fit_layers_jointly(raw_images, pairs, lags, frame_rate_hz, pitch_m, reference,
                                    min_pair_fraction=min_pair_fraction)
-        if joint.layers:
-            layers, order = _joint_layers(joint, layers, order, images, dts, pitch_m)
+        # Slower layers stay the static layer's (step 6), as without the joint fit; one moving
+        # layer keeps its deblended track, whose speed is unbiased (the model's shape is not
+        # the data's exactly: +2-4 % on the plant's single 10 m/s layer over 2 s).
+        moving = [l for l in joint.layers if l["travel_subaps"] >= min_distance_subaps + min_travel_subaps]
+        if len(moving) >= 2:
+            layers, order = _joint_layers(replace(joint, layers=moving), layers, order, images, dts, pitch_m)
     # Step 6 again, with the deblended winds.
     static = static_layer(pool.per_lag, moving_lags, dts,
                           [(l["vx_m_s"] / pitch_m, l["vy_m_s"] / pitch_m) for l in layers], reference,

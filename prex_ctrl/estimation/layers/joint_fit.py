@@ -287,7 +287,7 @@ def fit_layers_jointly(
     max_layers: int = 4,
     max_speed_m_s: float = 30.0,
     min_pair_fraction: float = 0.1,
-    min_strength: float = 0.1,
+    min_strength: float = 0.15,
     min_travel_subaps: float = 0.5,
     outer_scale_m: float | None = None,
     speed_step_m_s: float = 0.25,
