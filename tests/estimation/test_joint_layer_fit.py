@@ -79,7 +79,8 @@ def test_theory_shape_is_normalised_symmetric_and_transverse_wider():
     # (longitudinal), whose covariance falls off faster (Fried 1977).
     assert slope_covariance("xx", 0.0, 2.0, PITCH) > 5 * slope_covariance("xx", 2.0, 0.0, PITCH)
     assert slope_covariance("xy", 1.0, 0.0, PITCH) == pytest.approx(0.0, abs=1e-9)
-    assert slope_covariance("xy", 1.0, 1.0, PITCH) > 0
+    # Cov(dW/dx(0), dW/dy(d)) = D_xy(d) / 2 < 0 for d along the diagonal (D ~ r^5/3).
+    assert slope_covariance("xy", 1.0, 1.0, PITCH) < 0
     with pytest.raises(ValueError, match="component"):
         slope_covariance("zz", 0.0, 0.0, PITCH)
 
@@ -137,7 +138,8 @@ def test_single_layer_checks_reject_a_peak_that_changes_velocity_or_deforms():
     assert wind.quality == QUALITY_OK and single_layer_checks(wind) == []
     from dataclasses import replace
     lags = list(wind.lags)
-    moving = [i for i, f in enumerate(lags) if np.all(np.isfinite(f.velocity_m_s))]
+    moving = [i for i, f in enumerate(lags) if f.quality == QUALITY_OK]
+    assert len(moving) >= 2
     i = moving[-1]
     v = lags[i].velocity_m_s
     lags[i] = replace(lags[i], velocity_m_s=(v[0] * 1.3, v[1] * 1.3))

@@ -87,7 +87,9 @@ class Verdict:
 
 
 def _usable(estimate: WindEstimate):
-    return [f for f in estimate.lags if f.lag_frames > 0 and np.all(np.isfinite(f.velocity_m_s))]
+    """The offsets whose peak the wind fit used (a velocity, a usable verdict)."""
+    return [f for f in estimate.lags if f.lag_frames > 0 and f.quality in (QUALITY_OK, QUALITY_MULTIPLE_LAYERS)
+            and np.all(np.isfinite(f.velocity_m_s))]
 
 
 def single_layer_checks(estimate: WindEstimate, reference_variance: float | None = None) -> list[str]:
