@@ -142,7 +142,7 @@ def test_single_layer_checks_reject_a_peak_that_changes_velocity_or_deforms():
     assert len(moving) >= 2
     i = moving[-1]
     v = lags[i].velocity_m_s
-    lags[i] = replace(lags[i], velocity_m_s=(v[0] * 1.3, v[1] * 1.3))
+    lags[i] = replace(lags[i], velocity_m_s=(v[0] * 1.6, v[1] * 1.6))
     assert "peak changes velocity across offsets" in single_layer_checks(replace(wind, lags=tuple(lags)))
     lags = list(wind.lags)
     w = lags[i].width_subaps

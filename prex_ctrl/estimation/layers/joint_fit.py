@@ -261,6 +261,16 @@ def _seeds(problem: _Problem, residual_images, grid, existing, min_travel, n_sta
     return starts
 
 
+def _jacobian(problem: _Problem, u: NDArray, step: float = 1e-3) -> NDArray:
+    """Central-difference Jacobian of the projected residual at the velocities ``u`` (subapertures / s)."""
+    cols = []
+    for j in range(u.size):
+        du = np.zeros_like(u)
+        du[j] = step
+        cols.append((problem.solve(u + du)[1] - problem.solve(u - du)[1]) / (2 * step))
+    return np.column_stack(cols)
+
+
 def _residual_images(problem: _Problem, u: NDArray, coef: NDArray) -> NDArray:
     """The maps minus the model (1) of velocities ``u``, NaN where not fitted."""
     size, centre = problem.size, (problem.size - 1) // 2
@@ -369,7 +379,7 @@ def fit_layers_jointly(
         history.append(n_eff * math.log(rss / n_eff) + (3 * k + problem.n_lags) * math.log(n_eff))
     chosen = 0
     for k in range(1, len(models)):
-        if models[k][1][:k].min() < min_strength * reference_variance:
+        if models[k][1][:k].min() * problem.scale < min_strength * reference_variance:
             break
         if history[k] < history[chosen]:
             chosen = k
@@ -382,7 +392,8 @@ def fit_layers_jointly(
     if k:
         dof = max(n - (3 * k + problem.n_lags), 1)
         try:
-            cov_u = np.linalg.inv(best_jac.T @ best_jac) * best_rss / dof * kappa
+            jac = _jacobian(problem, best_u)
+            cov_u = np.linalg.inv(jac.T @ jac) * best_rss / dof * kappa
         except np.linalg.LinAlgError:
             cov_u = np.full((2 * k, 2 * k), np.nan)
         total = float(best_coef[:k].sum())
