@@ -92,7 +92,8 @@ def analyse_layers(record, all_subapertures: bool = False, *, window: slice = sl
     -------
     report : LayerReport
     estimate : WindEstimate
-        The single-layer wind with the layer triage (:func:`classify_wind`), fitted as
+        The single-layer wind with the verdict shared with ``prex wind``
+        (:func:`prex_ctrl.estimation.layers.verdict.analyse_telemetry`), fitted as
         ``prex wind`` and ``prex survey`` fit it: every valid subaperture at the centroid of
         its lit part (:func:`prex_ctrl.estimation.subapertures.wind_fit_inputs`).
     maps : ndarray, shape (n_lags, 2N - 1, 2N - 1)
@@ -100,32 +101,10 @@ def analyse_layers(record, all_subapertures: bool = False, *, window: slice = sl
     lags : ndarray of int
         Offsets of the maps, frames (0 first).
     """
-    import numpy as np
+    from prex_ctrl.estimation.layers.verdict import analyse_telemetry
 
-    from prex_ctrl.cli.wind_command import pol_slopes_of
-    from prex_ctrl.estimation.covariance import covariance_maps
-    from prex_ctrl.estimation.layers import classify_wind, default_layer_lags, detect_layers
-    from prex_ctrl.estimation.subapertures import fully_illuminated_mask, wind_fit_inputs
-    from prex_ctrl.estimation.wind_fit import choose_binning, estimate_wind
-
-    all_pol = pol = pol_slopes_of(record)[window]
-    mask = record.subap_mask
-    if not all_subapertures:
-        diameter = record.telescope_diameter_m
-        mask = fully_illuminated_mask(mask, diameter, record.central_obstruction_m if diameter else None)
-        pol = np.where(mask, pol, np.nan)
-    rate, pitch = record.frame_rate_hz, record.subap_pitch_m
-    binning = choose_binning(rate, pitch, MAX_SPEED_M_S, None)
-    lags = default_layer_lags(rate, pitch, pol.shape[0], binning=binning, max_speed_m_s=MAX_SPEED_M_S)
-    if len(lags) == 0:
-        raise ValueError(f"{pol.shape[0]} frames ({pol.shape[0] / rate:.3g} s) are too few for any temporal offset")
-    report = detect_layers(pol, mask, rate, pitch, lags, binning=binning, max_speed_m_s=MAX_SPEED_M_S)
-    lags = np.array([lp.lag_frames for lp in report.lags], dtype=np.int64)
-    maps = covariance_maps(pol, mask, lags, binning=binning, dtype=np.float32)
-    # One P-REx wind for prex wind, survey and layers (and so one comparison with the site).
-    geometry = wind_fit_inputs(record.subap_mask, record.telescope_diameter_m or None,
-                               record.central_obstruction_m, on_grid=on_grid)
-    estimate = classify_wind(estimate_wind(all_pol, record.subap_mask, rate, pitch, **geometry), report)
+    report, estimate, maps, lags, _ = analyse_telemetry(record, all_subapertures, on_grid=on_grid,
+                                                        max_speed_m_s=MAX_SPEED_M_S, frames=window)
     return report, estimate, maps, lags
 
 

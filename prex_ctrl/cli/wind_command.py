@@ -80,8 +80,7 @@ def format_table(estimate: WindEstimate, file: str, reason: str | None = None) -
 def run(args: argparse.Namespace) -> int:
     from drivers.files.reader import read_telemetry_source
     from prex_ctrl.cli.data_checks import telemetry_problems, verdict_reason
-    from prex_ctrl.estimation.subapertures import wind_fit_inputs
-    from prex_ctrl.estimation.wind_fit import estimate_wind
+    from prex_ctrl.estimation.layers.verdict import analyse_telemetry
 
     options.prepare_report_dir(args.write_aot, "--write-aot")
     source = read_telemetry_source(args.file)
@@ -89,12 +88,9 @@ def run(args: argparse.Namespace) -> int:
     pol = pol_slopes_of(record)
     window = options.data_window(pol.shape[0], record.frame_rate_hz, args.start_s, args.duration_s)
     problems = telemetry_problems(record, window, pol)
-    geometry = wind_fit_inputs(record.subap_mask, record.telescope_diameter_m, record.central_obstruction_m,
-                               on_grid=args.on_grid)
     try:
-        estimate = estimate_wind(
-            pol[window], record.subap_mask, record.frame_rate_hz, record.subap_pitch_m, **geometry,
-        )
+        # The verdict prex layers gives the same data: the wind fit judged with the layer profile.
+        _, estimate, _, _, _ = analyse_telemetry(record, on_grid=args.on_grid, frames=window)
     except ValueError as exc:  # too few frames for any offset: say why in the data's terms
         raise ValueError(f"{args.file}: {'; '.join(problems) or exc}") from None
     reason = verdict_reason(estimate.quality, problems)
