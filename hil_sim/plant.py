@@ -24,19 +24,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil_sim.atmosphere.frozen_flow import Atmosphere, TurbulentLayer
-from hil_sim.ao.deformable_mirror import Corrector
-from hil_sim.interferometer.delay_line import DelayLine
-from hil_sim.interferometer.fringe_tracker import FringeMeasurement, FringeTracker
-from hil_sim.interferometer.array import ArrayGeometry
-from hil_sim.ao.pupil import Pupil
-from hil_sim.ao.shack_hartmann import ARCSEC, centroid_noise_rms_rad
-from hil_sim.ao.telescope import AOFrame, AOTelescope, wavefront_sensor_from_config
-from hil_sim.interferometer.vibrations import InstrumentVibrations, VibrationLine
+from hil_sim import plant_models as models
+from hil_sim.ao.telescope import AOFrame, AOTelescope
 from hil_sim.config import PlantConfig
+from hil_sim.interferometer.fringe_tracker import FringeMeasurement
+from hil_sim.plant_models import SeedStreams, seeing_fwhm_arcsec
 
-# Margin of the phase screens beyond the pupils, m (interpolation and safety).
-_FOOTPRINT_MARGIN_M = 1.0
+__all__ = ["HILPlant", "PlantStep", "seeing_fwhm_arcsec"]
 
 
 @dataclass(frozen=True)
@@ -79,12 +73,6 @@ class PlantStep:
     residual_opd_m: np.ndarray
 
 
-def seeing_fwhm_arcsec(r0_500nm_m: float, wavelength_m: float) -> float:
-    """Seeing FWHM 0.98 lambda / r0(lambda), arcsec, with r0 ~ lambda^(6/5)."""
-    r0 = r0_500nm_m * (wavelength_m / 500e-9) ** 1.2
-    return 0.98 * wavelength_m / r0 / ARCSEC
-
-
 class HILPlant:
     """The simulated interferometer: atmosphere, AO telescopes, delay lines, FT.
 
@@ -103,98 +91,17 @@ class HILPlant:
         self.dt_s = 1.0 / sim.clock_rate_hz
         self.ticks_per_frame = round(sim.clock_rate_hz / config.ao.frame_rate_hz)
         self.n_ticks = int(round(sim.duration_s * sim.clock_rate_hz))
-        streams = np.random.SeedSequence(self.seed).spawn(5)
-        atmosphere_seq, wfs_seq, ft_seq, vib_seq, dl_seq = streams
-
-        names = [t.name for t in config.array.telescopes]
-        positions = np.array([(t.x_m, t.y_m) for t in config.array.telescopes])
-        self.geometry = ArrayGeometry(names, positions)
-
-        tel, wfs_cfg = config.telescope, config.wfs
-        self.pupil = Pupil(
-            tel.diameter_m, tel.central_obstruction_m, wfs_cfg.subapertures,
-            tel.pupil_pixels_per_subaperture, wfs_cfg.min_illumination,
-        )
-        field_pixels = round(wfs_cfg.field_of_view_arcsec / wfs_cfg.pixel_scale_arcsec)
-        self.slope_noise_rms_rad = centroid_noise_rms_rad(
-            wfs_cfg.photons_per_subaperture, wfs_cfg.wavelength_m, self.pupil.pitch_m,
-            seeing_fwhm_arcsec(config.atmosphere.r0_m, wfs_cfg.wavelength_m),
-            wfs_cfg.pixel_scale_arcsec, field_pixels, wfs_cfg.read_noise_electrons,
-        )
-        wfs = wavefront_sensor_from_config(self.pupil, wfs_cfg, self.slope_noise_rms_rad)
-        dm = config.dm
-        corrector = Corrector(
-            self.pupil, dm.layout, dm.coupling, dm.tip_tilt_mirror,
-            tuple(dm.ring_actuators), dm.actuator_radius_frac, dm.actuators,
-        )
-        ao = config.ao
-        # The optics are shared: every telescope has the same, calibrated once.
-        self.telescopes: list[AOTelescope] = []
-        for name, pos, child in zip(names, positions, wfs_seq.spawn(len(names))):
-            self.telescopes.append(
-                AOTelescope(
-                    name, tuple(pos), self.pupil, wfs, corrector, ao.loop_gain,
-                    ao.loop_delay_frames, ao.integrator_leak, ao.regularisation,
-                    np.random.default_rng(child),
-                    calibration=self.telescopes[0] if self.telescopes else None,
-                )
-            )
+        streams = SeedStreams.from_seed(self.seed, len(config.array.telescopes))
+        self.geometry = models.array_geometry(config)
+        self.pupil = models.make_pupil(config)
+        self.slope_noise_rms_rad = models.slope_noise_rms_rad(config, self.pupil)
+        self.telescopes: list[AOTelescope] = models.ao_telescopes(config, self.pupil, streams)
         self._corner_xy = [t.corner_positions_m() for t in self.telescopes]
-        all_x = np.concatenate([xy[0] for xy in self._corner_xy])
-        all_y = np.concatenate([xy[1] for xy in self._corner_xy])
-        footprint = (
-            all_x.min() - _FOOTPRINT_MARGIN_M, all_x.max() + _FOOTPRINT_MARGIN_M,
-            all_y.min() - _FOOTPRINT_MARGIN_M, all_y.max() + _FOOTPRINT_MARGIN_M,
-        )
-        atm = config.atmosphere
-        self.atmosphere = Atmosphere(
-            r0_m=atm.r0_m,
-            L0_m=atm.L0_m,
-            layers=[
-                TurbulentLayer(l.altitude_m, l.cn2_fraction, l.wind_speed_m_s, l.wind_direction_deg)
-                for l in atm.layers
-            ],
-            pixel_scale_m=self.pupil.pixel_m,
-            footprint=footprint,
-            # One AO frame more: the piston between frames is interpolated towards the next.
-            duration_s=sim.duration_s + 1.0 / config.ao.frame_rate_hz,
-            rng=np.random.default_rng(atmosphere_seq),
-        )
+        self.atmosphere = models.make_atmosphere(config, self.pupil, self._corner_xy, streams)
         self._samplers = [self.atmosphere.make_sampler(x, y) for x, y in self._corner_xy]
-
-        dl = config.delay_line
-        self.delay_lines = [
-            DelayLine(
-                dt_s=self.dt_s, latency_s=dl.latency_s,
-                piezo_bandwidth_hz=dl.piezo_bandwidth_hz, piezo_damping=dl.piezo_damping,
-                piezo_stroke_m=dl.piezo_stroke_m,
-                carriage_bandwidth_hz=dl.carriage_bandwidth_hz,
-                carriage_damping=dl.carriage_damping, carriage_stroke_m=dl.carriage_stroke_m,
-                slew_rate_m_s=dl.slew_rate_m_s, readback_noise_m=dl.readback_noise_m,
-                rng=np.random.default_rng(child),
-            )
-            for child in dl_seq.spawn(len(names))
-        ]
-        ft = config.fringe_tracker
-        # A single telescope has no baseline, hence no fringe tracker.
-        self.fringe_tracker = None if self.geometry.n_baselines == 0 else FringeTracker(
-            dt_s=self.dt_s, rate_hz=ft.rate_hz, n_baselines=self.geometry.n_baselines,
-            latency_s=ft.latency_s, wavelength_m=ft.wavelength_m,
-            photons_per_exposure=ft.photons_per_exposure, visibility=ft.visibility,
-            noise_rms_m=ft.noise_rms_m, rng=np.random.default_rng(ft_seq),
-        )
-        vib = config.vibrations
-        self.vibrations = InstrumentVibrations(
-            dt_s=self.dt_s,
-            n_telescopes=len(names),
-            lines=[
-                VibrationLine(names.index(l.telescope), l.frequency_hz, l.amplitude_rms_m)
-                for l in vib.lines
-            ],
-            broadband_rms_m=vib.broadband_rms_m,
-            broadband_corner_hz=vib.broadband_corner_hz,
-            rng=np.random.default_rng(vib_seq),
-        )
+        self.delay_lines = models.delay_lines(config, streams)
+        self.fringe_tracker = models.fringe_tracker(config, self.geometry, streams)
+        self.vibrations = models.vibrations(config, streams)
         self._tick = 0
         self._next: tuple[list[np.ndarray], np.ndarray] | None = None
         self._frame_pistons: tuple[np.ndarray, np.ndarray] | None = None

@@ -35,7 +35,7 @@ class TelemetryRecorder:
 
     def __init__(self, plant: HILPlant) -> None:
         self.plant = plant
-        n = len(plant.telescopes)
+        n = len(plant.names)
         self._slopes: list[list[np.ndarray]] = [[] for _ in range(n)]
         self._commands: list[list[np.ndarray]] = [[] for _ in range(n)]
         self._counters: list[list[int]] = [[] for _ in range(n)]
@@ -62,7 +62,8 @@ class TelemetryRecorder:
         layers = cfg.atmosphere.layers
         ft_opd = np.array(self._ft_opd).reshape(len(self._ft_time), plant.geometry.n_baselines)
         records = []
-        for index, telescope in enumerate(plant.telescopes):
+        interaction_matrix = np.asarray(plant.interaction_matrix)  # the same for every telescope
+        for index, name in enumerate(plant.names):
             ft = {}
             if index > 0 and self._ft_time:
                 baseline = next(
@@ -77,12 +78,12 @@ class TelemetryRecorder:
                     subap_mask=plant.subap_mask.copy(),
                     residual_slopes=np.array(self._slopes[index]),
                     dm_commands=np.array(self._commands[index]),
-                    interaction_matrix=telescope.interaction_matrix.toarray(),
+                    interaction_matrix=interaction_matrix.copy(),
                     loop_delay_frames=cfg.ao.loop_delay_frames,
                     frame_counter=np.array(self._counters[index], dtype=np.int64),
                     timestamp_s=np.array(self._times[index]),
                     true_piston_m=np.array(self._pistons[index]),
-                    telescope=telescope.name,
+                    telescope=name,
                     telescope_diameter_m=cfg.telescope.diameter_m,
                     central_obstruction_m=cfg.telescope.central_obstruction_m,
                     wfs_wavelength_m=cfg.wfs.wavelength_m,

@@ -32,6 +32,8 @@ import numpy as np
 from scipy import signal
 
 from hil_sim.plant import HILPlant, PlantStep
+from hil_sim.stream.closed_plant import StreamPlant
+from hil_sim.stream.store import StreamStore
 from hil_sim.recording.recorder import TelemetryRecorder
 from hil_sim.config import PlantConfig
 from prex_ctrl.design import TuningResult, tune, woofer_loop
@@ -172,7 +174,7 @@ def chain_latency_s(config: PlantConfig) -> float:
     return config.fringe_tracker.latency_s + config.delay_line.latency_s + 1.0 / config.ao.frame_rate_hz
 
 
-def plant_geometry(plant: HILPlant) -> AOGeometry:
+def plant_geometry(plant: HILPlant | StreamPlant) -> AOGeometry:
     """The plant's AO geometry, as the RTC's static data would give it to the controller node.
 
     Build the controller's pipeline with :func:`prex_ctrl.runtime.assembly.make_pipeline`
@@ -289,6 +291,7 @@ def run_closed_loop(
     controller_options: dict | None = None,
     step_observer: Callable[[PlantStep], None] | None = None,
     record_dir: str | None = None,
+    stream: StreamStore | None = None,
 ) -> ClosedLoopResult:
     """Run the plant with P-REx and the two-stage controller in process.
 
@@ -319,6 +322,10 @@ def run_closed_loop(
         :class:`hil_sim.recording.recorder.TelemetryRecorder`'s ``add``).
     record_dir : str, optional
         Write the run's telemetry there (NPZ per telescope), as :func:`run_over_links` does.
+    stream : StreamStore, optional
+        The open-loop stream of ``config`` and the seed
+        (:func:`hil_sim.stream.compute.ensure_stream`): the plant is then only its closed part
+        (:class:`hil_sim.stream.closed_plant.StreamPlant`), with bit-identical results.
 
     Returns
     -------
@@ -334,12 +341,12 @@ def run_closed_loop(
     fade = float(controller_options.get("fade_time_s", 0.5))
     if mode != MODE_OPEN and woofer_gain is None and open_result is None:
         open_result = run_closed_loop(config, MODE_OPEN, seconds, settle_s=settle_s, seed=seed,
-                                      pipeline_options=pipeline_options)
+                                      pipeline_options=pipeline_options, stream=stream)
     woofer_gain, crossover_hz, tuning = resolve_settings(config, mode, woofer_gain, crossover_hz,
                                                          open_result, seed)
     commanded_crossover = crossover_hz if mode == MODE_PREX_WOOFER else math.nan
 
-    plant = HILPlant(config, seed=seed)
+    plant = HILPlant(config, seed=seed) if stream is None else StreamPlant(config, stream, seed=seed)
     recorder = None if record_dir is None else TelemetryRecorder(plant)
     pipeline = make_pipeline(config, plant_geometry(plant), **(pipeline_options or {}))
     ctrl = make_controller(config, mode, woofer_gain, crossover_hz, **controller_options)
@@ -350,7 +357,7 @@ def run_closed_loop(
     if n_ticks > plant.n_ticks:
         raise ValueError(f"seconds={seconds} exceeds simulation.duration_s={config.simulation.duration_s}")
     n_bl = plant.geometry.n_baselines
-    n_tel = len(plant.telescopes)
+    n_tel = len(plant.names)
     tick_time = np.empty(n_ticks)
     residual = np.empty((n_ticks, n_bl))
     true_opd = np.empty((n_ticks, n_bl))
@@ -423,9 +430,9 @@ def run_closed_loop(
     )
 
 
-def _incidence(plant: HILPlant) -> np.ndarray:
+def _incidence(plant: HILPlant | StreamPlant) -> np.ndarray:
     """(n_baselines, n_telescopes) matrix giving the plant's baseline OPDs from per-telescope pistons."""
-    n = len(plant.telescopes)
+    n = len(plant.names)
     eye = np.eye(n)
     return np.stack([plant.geometry.opd_m(eye[:, j]) for j in range(n)], axis=1)
 
