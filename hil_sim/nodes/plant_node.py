@@ -39,6 +39,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import multiprocessing
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -53,6 +55,8 @@ from drivers.wire.actuator_states import Command
 from drivers.zmq_security import LinkSecurity
 from hil_sim.nodes.delay_line_node import ReceiptBatch
 from hil_sim.plant import HILPlant
+from hil_sim.stream.closed_plant import StreamPlant
+from hil_sim.stream.store import StreamStore
 from hil_sim.recording.recorder import TelemetryRecorder
 from hil_sim.nodes.rtc_emulator import EmulatedRTC
 from hil_sim.config import PlantConfig
@@ -314,7 +318,14 @@ class PlantNode:
         cannot make an answered frame late.
     start_timeout_s : float, optional
         Longest wait for the controller to subscribe and to reach every delay line, s;
-        default ``config.links.start_timeout_s``.
+        default: as long as ``controller_alive()`` holds if that is given, else
+        ``config.links.start_timeout_s``.
+    controller_alive : callable, optional
+        Whether the controller's process still runs (the start-up handshake: a controller
+        that is still compiling its kernels is waited for, a dead one is not).
+    stream_path : str, optional
+        An open-loop stream of ``config`` and the seed (:mod:`hil_sim.stream`): the plant is
+        then its closed part (:class:`hil_sim.stream.closed_plant.StreamPlant`), bit-identical.
     give_up_s : float
         Lock-step: frames unanswered for this long (wall time) end the run with an error.
     rtc_options : dict, optional
@@ -328,7 +339,9 @@ class PlantNode:
                  answer_timeout_s: float = 2.0, withheld_answer_timeout_s: float | None = None,
                  start_timeout_s: float | None = None, give_up_s: float = 30.0,
                  rtc_options: dict | None = None,
-                 node_faults: Callable[[Any, float], None] | None = None) -> None:
+                 node_faults: Callable[[Any, float], None] | None = None,
+                 controller_alive: Callable[[], bool] | None = None,
+                 stream_path: str | None = None) -> None:
         if pacing not in ("lockstep", "realtime"):
             raise ValueError(f"pacing must be 'lockstep' or 'realtime', got {pacing!r}")
         self.config = config
@@ -337,10 +350,16 @@ class PlantNode:
         self.withheld_answer_timeout_s = float(answer_timeout_s if withheld_answer_timeout_s is None
                                                else withheld_answer_timeout_s)
         self.give_up_s = float(give_up_s)
-        self.start_timeout_s = float(config.links.start_timeout_s if start_timeout_s is None
-                                     else start_timeout_s)
+        if start_timeout_s is not None:
+            self.start_timeout_s = float(start_timeout_s)
+        else:
+            self.start_timeout_s = math.inf if controller_alive is not None else float(config.links.start_timeout_s)
+        self.controller_alive = controller_alive
         self.node_faults = node_faults
-        self.plant = HILPlant(config, seed=seed)
+        if stream_path is None:
+            self.plant: HILPlant | StreamPlant = HILPlant(config, seed=seed)
+        else:
+            self.plant = StreamPlant(config, StreamStore.open(stream_path), seed=seed)
         security = link_security(config)
         links = config.links
         # One context: the RTC starts the CURVE authenticator on it, the node's sockets use it too.
@@ -361,13 +380,20 @@ class PlantNode:
         ------
         TimeoutError
             If that does not happen within ``start_timeout_s``.
+        RuntimeError
+            If the controller's process ended first (``controller_alive``).
         """
         deadline = time.monotonic() + self.start_timeout_s
+        next_check = 0.0
         while time.monotonic() < deadline:
             self.rtc.serve_static(timeout_s=0.0)
             self._poll_node(0.0, timeout_s=0.005)
             if self.rtc.has_subscriber() and self.node.all_lines_heard():
                 return
+            if self.controller_alive is not None and time.monotonic() > next_check:
+                next_check = time.monotonic() + 0.25
+                if not self.controller_alive():
+                    raise RuntimeError("the controller's process ended before it reached the plant's links")
         raise TimeoutError(
             f"no controller within {self.start_timeout_s} s (links.start_timeout_s): subscribed to "
             f"{self.rtc.endpoints[0]}: {self.rtc.has_subscriber()}, delay lines heard: {self.node.lines_heard()}"
@@ -547,10 +573,16 @@ def plant_process_main(config: PlantConfig, seconds: float, result_path: str, se
     """Entry point of the plant process (``multiprocessing`` spawn target): run and save.
 
     ``node_options`` are further arguments of :class:`PlantNode` (``pacing``,
-    ``answer_timeout_s``, ``rtc_options``, ``node_faults``; all picklable). With
-    ``record_dir`` the run's telemetry is also written there (NPZ per telescope).
+    ``answer_timeout_s``, ``rtc_options``, ``node_faults``, ``stream_path``; all picklable).
+    With ``record_dir`` the run's telemetry is also written there (NPZ per telescope). The
+    parent process is the controller's: the plant waits for it while it lives (unless
+    ``start_timeout_s`` is given).
     """
-    with PlantNode(config, seed=seed, **(node_options or {})) as node:
+    parent = multiprocessing.parent_process()
+    options = dict(node_options or {})
+    if parent is not None:
+        options.setdefault("controller_alive", parent.is_alive)
+    with PlantNode(config, seed=seed, **options) as node:
         recorder = None if record_dir is None else TelemetryRecorder(node.plant)
         run = node.run(seconds, recorder=recorder)
     if recorder is not None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -55,38 +56,79 @@ def register(commands: argparse._SubParsersAction) -> None:
                              "between the processes)")
     parser.add_argument("--report", metavar="DIR", default=None,
                         help="write figures, a summary JSON and the open-loop telemetry (for prex replay) to DIR")
+    parser.add_argument("--scheduler", metavar="ADDRESS",
+                        help="compute the open-loop stream on the Dask distributed cluster at ADDRESS "
+                             "(its workers must see the stream folder, $PREX_STREAM_DIR)")
     parser.set_defaults(run=run)
 
 
-def _progress(label: str, seconds: float):
-    """Progress on stderr: the mode and the simulated seconds done (one line, rewritten)."""
+class _Progress:
+    """Progress on stderr from the first second: the stream, then each mode, with an ETA.
 
-    def report(mode: str, simulated_s: float) -> None:
-        print(f"\r{label}: {mode:<12} {simulated_s:5.1f} / {seconds:g} s of sky", end="",
-              file=sys.stderr, flush=True)
+    One line per phase, rewritten in place: what is simulated, how far, and the remaining
+    wall time at the rate so far (of the whole command, ``n_runs`` mode runs).
+    """
 
-    return report
+    def __init__(self, n_runs: int, seconds: float) -> None:
+        self.n_runs, self.seconds = n_runs, seconds
+        self.t0 = time.perf_counter()
+        self._runs: list[tuple[str, str]] = []  # (setting, mode) in the order they started
+
+    def stream(self, label: str):
+        def report(p) -> None:
+            eta = "" if not np.isfinite(p.eta_s) else f", ETA {p.eta_s:.0f} s"
+            print(f"\r{label}: open-loop stream {p.frames_done}/{p.frames_total} AO frames "
+                  f"({p.workers} workers, {p.elapsed_s:.0f} s{eta})   ", end="", file=sys.stderr, flush=True)
+        return report
+
+    def mode(self, label: str):
+        def report(mode: str, simulated_s: float) -> None:
+            if (label, mode) not in self._runs:
+                self._runs.append((label, mode))
+            done = len(self._runs) - 1 + simulated_s / self.seconds
+            elapsed = time.perf_counter() - self.t0
+            eta = f"{elapsed * (self.n_runs - done) / done:.0f} s" if done > 0 else "?"
+            print(f"\r{label}: {mode:<12} {simulated_s:5.1f} / {self.seconds:g} s of sky "
+                  f"(run {len(self._runs)}/{self.n_runs}, ETA {eta})   ", end="", file=sys.stderr, flush=True)
+        return report
 
 
 def run(args: argparse.Namespace) -> int:
+    from hil_sim.stream.compute import ensure_stream
+    from prex_ctrl.hil.first_run import compile_kernels
     from prex_ctrl.hil.in_process import compare_modes, format_table
 
     if args.seconds < 5.0:
         raise ValueError(f"--seconds {args.seconds}: at least 5 s (the wind needs 2 s, the fade-in 0.5 s)")
     settings = {args.config: args.config} if args.config else SETTINGS
+    print(f"prex hil: {len(settings)} setting(s) x 3 modes, {args.seconds:g} s of sky each, "
+          f"links {args.links}", file=sys.stderr, flush=True)
+    configs: dict[str, object] = {
+        label: load_plant_config(source, overrides={"simulation.duration_s": args.seconds})
+        for label, source in settings.items()}
+    compile_kernels(next(iter(configs.values())))
+    progress = _Progress(3 * len(settings), args.seconds)
     summary = {}
     report: dict[str, list] = {}
-    configs: dict[str, object] = {}
-    for label, source in settings.items():
-        config = load_plant_config(source, overrides={"simulation.duration_s": args.seconds})
+    report_configs: dict[str, object] = {}
+    for label, config in configs.items():
+        # One stream per open-loop configuration and seed: the settings differ in the fringe
+        # tracker only, so the second finds the first's (and a re-run finds both).
+        t0 = time.perf_counter()
+        stream = ensure_stream(config, args.seed, scheduler=args.scheduler,
+                               progress=progress.stream(label))
+        computed = time.perf_counter() - t0 > 0.5
+        print(f"\r{label}: open-loop stream {stream.key} "
+              + (f"computed ({stream.header.get('compute_s', float('nan')):.1f} s)" if computed
+                 else f"reused from {stream.path.parent}") + " " * 20, file=sys.stderr, flush=True)
         record_dir = None
         if args.report:
             record_dir = Path(args.report) / _slug(label) / "telemetry"
-        runner = _runner(args.links, args.actuator, record_dir)
-        results = compare_modes(config, args.seconds, seed=args.seed, progress=_progress(label, args.seconds),
+        runner = _runner(args.links, args.actuator, record_dir, stream)
+        results = compare_modes(config, args.seconds, seed=args.seed, progress=progress.mode(label),
                                 runner=runner)
         report[_slug(label)] = results
-        configs[_slug(label)] = config
+        report_configs[_slug(label)] = config
         print(file=sys.stderr)
         summary[label] = {
             "config": config.name,
@@ -102,9 +144,11 @@ def run(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"\n{label} ({config.name}), residual OPD per baseline:")
             print(format_table(results))
+    print(f"prex hil: done in {time.perf_counter() - progress.t0:.0f} s", file=sys.stderr, flush=True)
     if args.report:
         from prex_ctrl.reporting.hil_report import write_hil_report
-        path = write_hil_report(args.report, report, configs=configs)
+        path = write_hil_report(args.report, report, configs=report_configs)
+        _write_aot(args.report, report_configs)
         if not args.json:
             print(f"\nreport: {path}")
     if args.json:
@@ -112,13 +156,35 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_aot(directory: str, configs: dict[str, object]) -> list[Path]:
+    """Beside each setting's NPZ telemetry, an AOT FITS file per telescope (ESO's AO telemetry format).
+
+    The open-loop run recorded one NPZ per telescope in ``<setting>/telemetry``; each is
+    written again as AOT (:func:`drivers.files.aot_write.write_aot`), with the tip-tilt
+    mirror's two columns when the DM has one.
+    """
+    from drivers.files.aot_write import write_aot
+    from drivers.files.npz import read_npz
+
+    written = []
+    for slug, config in configs.items():
+        folder = Path(directory) / slug / "telemetry"
+        tip_tilt = 2 if config.dm.tip_tilt_mirror else 0
+        for npz in sorted(folder.glob("*.npz")):
+            out = npz.with_name(npz.stem + "_aot.fits")
+            write_aot(read_npz(npz), out, tip_tilt_columns=tip_tilt, overwrite=True)
+            written.append(out)
+    return written
+
+
 def _slug(label: str) -> str:
     """A folder name for a setting label (a preset name or a file path)."""
     return Path(label).stem if label.endswith(".toml") else label
 
 
-def _runner(links: str, actuator: str, record_dir: Path | None):
-    """One mode's run for ``--links``; the open-loop run records its telemetry to ``record_dir``."""
+def _runner(links: str, actuator: str, record_dir: Path | None, stream=None):
+    """One mode's run for ``--links`` on the open-loop ``stream``; the open-loop run records its
+    telemetry to ``record_dir``."""
     if links == "in-process":
         from prex_ctrl.hil.in_process import run_closed_loop as run
         transport = {}
@@ -128,6 +194,6 @@ def _runner(links: str, actuator: str, record_dir: Path | None):
 
     def one_mode(config, mode, *args, step_observer=None, **kwargs):
         record = str(record_dir) if (record_dir is not None and mode == MODE_OPEN) else None
-        return run(config, mode, *args, record_dir=record, **transport, **kwargs)
+        return run(config, mode, *args, record_dir=record, stream=stream, **transport, **kwargs)
 
     return one_mode

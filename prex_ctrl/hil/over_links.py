@@ -13,6 +13,7 @@ reproduces the in-process :func:`run_closed_loop` of the same seed; the result i
 from __future__ import annotations
 
 import dataclasses
+import math
 import multiprocessing
 import socket
 import tempfile
@@ -33,6 +34,7 @@ from prex_ctrl.hil.in_process import (
 )
 from prex_ctrl.runtime.node import ControllerNode
 from hil_sim.config import PlantConfig
+from hil_sim.stream.store import StreamStore
 from prex_ctrl.design import woofer_loop
 
 Transport = Literal["ipc", "tcp"]
@@ -110,6 +112,7 @@ def run_over_links(
     start_timeout_s: float | None = None,
     record_dir: str | None = None,
     plant_options: dict | None = None,
+    stream: StreamStore | None = None,
 ) -> ClosedLoopResult:
     """One closed-loop mode with the plant in a child process and the controller here.
 
@@ -122,14 +125,17 @@ def run_over_links(
     pacing : {"lockstep", "realtime"}
         Plant pacing (:mod:`hil_sim.nodes.plant_node`).
     start_timeout_s : float, optional
-        Longest wait of each side for the other at start-up, s (default
-        ``config.links.start_timeout_s``): the plant for the controller's first commands, the
-        controller for the plant's static data and delay lines.
+        Longest wait of each side for the other at start-up, s. Default: a handshake, each
+        side waits for the other as long as the other's process lives (a controller
+        compiling its kernels on a loaded machine is waited for, a dead plant is not).
     record_dir : str, optional
         Write the run's telemetry there (NPZ per telescope, from the plant process).
     plant_options : dict, optional
         Further arguments of :class:`hil_sim.nodes.plant_node.PlantNode` (picklable), e.g.
         ``answer_timeout_s`` or ``rtc_options={"faults": MessageFaults(...)}`` for fault injection.
+    stream : StreamStore, optional
+        The open-loop stream of ``config`` and the seed: the plant process then runs only the
+        closed part on it (:class:`hil_sim.stream.closed_plant.StreamPlant`), bit-identical.
 
     Returns
     -------
@@ -144,28 +150,33 @@ def run_over_links(
     if mode != MODE_OPEN and woofer_gain is None and open_result is None:
         open_result = run_over_links(config, MODE_OPEN, seconds, seed=seed, settle_s=settle_s,
                                      pipeline_options=pipeline_options, transport=transport,
-                                     actuator=actuator, pacing=pacing, plant_options=plant_options)
+                                     actuator=actuator, pacing=pacing, plant_options=plant_options,
+                                     start_timeout_s=start_timeout_s, stream=stream)
     woofer_gain, crossover_hz, tuning = resolve_settings(config, mode, woofer_gain, crossover_hz, open_result, seed)
     controller_options = dict(controller_options or {})
     fade = float(controller_options.get("fade_time_s", 0.5))
 
     from hil_sim.nodes.plant_node import PlantRun, plant_process_main
 
-    start_timeout_s = float(config.links.start_timeout_s if start_timeout_s is None else start_timeout_s)
+    plant_side = {"pacing": pacing, **(plant_options or {})}
+    if start_timeout_s is not None:
+        plant_side["start_timeout_s"] = float(start_timeout_s)
+    if stream is not None:
+        plant_side["stream_path"] = str(stream.path)
+    wait_s = math.inf if start_timeout_s is None else float(start_timeout_s)
     with tempfile.TemporaryDirectory(prefix="prex-hil-") as tmp:
         run_config = private_links(config, Path(tmp), transport, actuator)
         result_path = str(Path(tmp) / "plant.npz")
         ctx = multiprocessing.get_context("spawn")
         plant = ctx.Process(target=plant_process_main, name="prex-hil-plant",
-                            args=(run_config, seconds, result_path, seed, record_dir,
-                                  {"pacing": pacing, "start_timeout_s": start_timeout_s,
-                                   **(plant_options or {})}), daemon=True)
+                            args=(run_config, seconds, result_path, seed, record_dir, plant_side),
+                            daemon=True)
         plant.start()
         node = None
         t_wall = time.perf_counter()
         try:
             node = _connect(run_config, mode, woofer_gain, crossover_hz, pipeline_options,
-                            controller_options, plant, start_timeout_s)
+                            controller_options, plant, wait_s)
             n_frames = int(round(seconds * config.ao.frame_rate_hz))
             last = -1
 
@@ -247,7 +258,7 @@ def _connect(config: PlantConfig, mode: str, woofer_gain: float, crossover_hz: f
     if not plant.is_alive():
         node.close()
         raise RuntimeError(f"the plant process exited (code {plant.exitcode}) before the controller reached its "
-                           f"delay lines: it waits links.start_timeout_s = {timeout_s} s (see its traceback above)")
+                           "delay lines (see its traceback above)")
     return node
 
 

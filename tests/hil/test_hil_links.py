@@ -125,33 +125,47 @@ def test_an_actuator_that_stops_answering_puts_the_loop_in_the_safe_state(config
     _ledger_exact(over.counters)
 
 
-def test_a_controller_slower_to_start_than_links_start_timeout_is_a_clear_error(monkeypatch, capfd):
-    """The plant waits links.start_timeout_s for its controller (a cold numba cache takes tens of s).
+def test_a_controller_slower_to_start_than_links_start_timeout_is_waited_for(monkeypatch):
+    """Start-up is a handshake: the plant waits for its controller as long as its process lives.
 
-    Here the controller's warm-up is made slower than that: the plant gives up naming the
-    key, and the run fails saying the plant exited, instead of each side waiting on its own clock.
+    The controller's warm-up (a cold numba cache takes minutes on a loaded machine) is made
+    to last 3 s, longer than ``links.start_timeout_s`` = 1 s: the run still succeeds.
     """
     from prex_ctrl.runtime import node
 
+    real_warm_up = node._warm_up
+
     def slow_warm_up(*args, **kwargs):
-        # Slower than the plant's timeout by construction: the warm-up lasts until the plant
-        # has given up (bounded, in case it never does: then the assertions below fail). The
-        # kernels are not compiled: the run ends before its first frame.
+        time.sleep(3.0)
+        return real_warm_up(*args, **kwargs)
+
+    monkeypatch.setattr(node, "_warm_up", slow_warm_up)
+    config = load_plant_config(None, overrides={"simulation.duration_s": SECONDS, "array.telescopes": TWO_UTS,
+                                          "links.start_timeout_s": 1.0, "links.request_timeout_s": 60.0,
+                                          "links.request_retries": 1})
+    result = run_over_links(config, "prex+woofer", SECONDS, woofer_gain=GAIN, crossover_hz=0.0)
+    assert result.counters["links"]["late_frames"] == 0
+    assert len(result.frame_time_s) == round(SECONDS * config.ao.frame_rate_hz)
+
+
+def test_an_explicit_start_timeout_shorter_than_the_controllers_start_is_a_clear_error(monkeypatch, capfd):
+    """With ``start_timeout_s`` given, the plant gives up after it, naming the wait, and the run
+    fails saying the plant exited."""
+    from prex_ctrl.runtime import node
+
+    def slow_warm_up(*args, **kwargs):
+        # Lasts until the plant has given up (bounded: then the assertions below fail).
         deadline = time.monotonic() + 120.0
         while time.monotonic() < deadline and any(
                 p.name == "prex-hil-plant" and p.is_alive() for p in multiprocessing.active_children()):
             time.sleep(0.05)
 
     monkeypatch.setattr(node, "_warm_up", slow_warm_up)
-    # The static-data request waits as long as the plant may take to come up (a spawned
-    # process importing numba, slower under load): the controller's first request is the one
-    # answered, so its own 2 s start-up deadline never runs out on retries.
     config = load_plant_config(None, overrides={"simulation.duration_s": SECONDS, "array.telescopes": TWO_UTS,
-                                          "links.start_timeout_s": 2.0, "links.request_timeout_s": 60.0,
-                                          "links.request_retries": 1})
-    with pytest.raises(RuntimeError, match=r"plant process exited .*links\.start_timeout_s = 2\.0 s"):
-        run_over_links(config, "prex+woofer", SECONDS, woofer_gain=GAIN, crossover_hz=0.0)
-    assert "no controller within 2.0 s (links.start_timeout_s)" in capfd.readouterr().err
+                                          "links.request_timeout_s": 60.0, "links.request_retries": 1})
+    with pytest.raises(RuntimeError, match=r"plant process exited .*before the controller reached"):
+        run_over_links(config, "prex+woofer", SECONDS, woofer_gain=GAIN, crossover_hz=0.0, start_timeout_s=2.0)
+    assert "no controller within 2.0 s" in capfd.readouterr().err
 
 
 @pytest.fixture(scope="module")
