@@ -48,9 +48,9 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--seconds", type=float, default=15.0, help="simulated seconds per mode (default 15)")
     parser.add_argument("--seed", type=int, default=None, help="overrides simulation.seed")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
-    parser.add_argument("--links", choices=LINKS, default="ipc",
-                        help="how plant and controller meet: ipc (default; separate processes over ZeroMQ ipc), "
-                             "tcp (loopback TCP with CURVE), in-process (one process, no sockets)")
+    parser.add_argument("--links", choices=LINKS, default="in-process",
+                        help="how plant and controller meet: in-process (default; one process per setting, "
+                             "no sockets), ipc (separate processes over ZeroMQ ipc), tcp (loopback TCP with CURVE)")
     parser.add_argument("--actuator", choices=("zmq", "can"), default="zmq",
                         help="delay-line link with --links ipc/tcp: zmq (default) or can (python-can bus "
                              "between the processes)")
@@ -73,6 +73,7 @@ class _Progress:
         self.n_runs, self.seconds = n_runs, seconds
         self.t0 = time.perf_counter()
         self._runs: list[tuple[str, str]] = []  # (setting, mode) in the order they started
+        self._now: dict[str, tuple[str, float]] = {}  # per setting: its current mode and simulated s
 
     def stream(self, label: str):
         def report(p) -> None:
@@ -85,11 +86,15 @@ class _Progress:
         def report(mode: str, simulated_s: float) -> None:
             if (label, mode) not in self._runs:
                 self._runs.append((label, mode))
-            done = len(self._runs) - 1 + simulated_s / self.seconds
+            self._now[label] = (mode, simulated_s)
+            # Settings may run side by side: each one's runs before its current one, plus its share of that.
+            done = sum(sum(1 for lab, _ in self._runs if lab == this) - 1 + t / self.seconds
+                       for this, (_, t) in self._now.items())
             elapsed = time.perf_counter() - self.t0
             eta = f"{elapsed * (self.n_runs - done) / done:.0f} s" if done > 0 else "?"
-            print(f"\r{label}: {mode:<12} {simulated_s:5.1f} / {self.seconds:g} s of sky "
-                  f"(run {len(self._runs)}/{self.n_runs}, ETA {eta})   ", end="", file=sys.stderr, flush=True)
+            now = " | ".join(f"{lab}: {m} {t:4.1f}/{self.seconds:g} s" for lab, (m, t) in self._now.items())
+            print(f"\r{now} of sky (run {len(self._runs)}/{self.n_runs}, ETA {eta})   ",
+                  end="", file=sys.stderr, flush=True)
         return report
 
 
@@ -108,28 +113,42 @@ def run(args: argparse.Namespace) -> int:
         for label, source in settings.items()}
     compile_kernels(next(iter(configs.values())))
     progress = _Progress(3 * len(settings), args.seconds)
-    summary = {}
-    report: dict[str, list] = {}
-    report_configs: dict[str, object] = {}
+    streams = {}
     for label, config in configs.items():
         # One stream per open-loop configuration and seed: the settings differ in the fringe
         # tracker only, so the second finds the first's (and a re-run finds both).
         t0 = time.perf_counter()
-        stream = ensure_stream(config, args.seed, scheduler=args.scheduler,
-                               progress=progress.stream(label))
+        streams[label] = ensure_stream(config, args.seed, scheduler=args.scheduler,
+                                       progress=progress.stream(label))
         computed = time.perf_counter() - t0 > 0.5
-        print(f"\r{label}: open-loop stream {stream.key} "
-              + (f"computed ({stream.header.get('compute_s', float('nan')):.1f} s)" if computed
-                 else f"reused from {stream.path.parent}") + " " * 20, file=sys.stderr, flush=True)
-        record_dir = None
-        if args.report:
-            record_dir = Path(args.report) / _slug(label) / "telemetry"
-        runner = _runner(args.links, args.actuator, record_dir, stream)
-        results = compare_modes(config, args.seconds, seed=args.seed, progress=progress.mode(label),
-                                runner=runner)
+        print(f"\r{label}: open-loop stream {streams[label].key} "
+              + (f"computed ({streams[label].header.get('compute_s', float('nan')):.1f} s)" if computed
+                 else f"reused from {streams[label].path.parent}") + " " * 20, file=sys.stderr, flush=True)
+    record_dirs = {label: None if not args.report else Path(args.report) / _slug(label) / "telemetry"
+                   for label in configs}
+    if args.links == "in-process" and len(configs) > 1:
+        # The settings share the stream and nothing else: one process each, side by side.
+        from prex_ctrl.hil.parallel_settings import SettingJob, compare_settings
+
+        jobs = [SettingJob(label, config, str(streams[label].path),
+                           None if record_dirs[label] is None else str(record_dirs[label]))
+                for label, config in configs.items()]
+        all_results = compare_settings(jobs, args.seconds, args.seed,
+                                       progress=lambda label, mode, t: progress.mode(label)(mode, t))
+    else:
+        all_results = {}
+        for label, config in configs.items():
+            runner = _runner(args.links, args.actuator, record_dirs[label], streams[label])
+            all_results[label] = compare_modes(config, args.seconds, seed=args.seed,
+                                               progress=progress.mode(label), runner=runner)
+    print(file=sys.stderr)
+    summary = {}
+    report: dict[str, list] = {}
+    report_configs: dict[str, object] = {}
+    for label, config in configs.items():
+        results = all_results[label]
         report[_slug(label)] = results
         report_configs[_slug(label)] = config
-        print(file=sys.stderr)
         summary[label] = {
             "config": config.name,
             "baselines": list(results[0].baselines),
