@@ -1,11 +1,17 @@
 """``prex hil``: the closed loop on the simulated VLTI, open loop vs FT only vs P-REx + FT.
 
-By default the plant (with its emulated RTC and delay-line node) and the controller run in
-separate processes and meet only on the real-time links (ZeroMQ ipc, the actuator on
-ZeroMQ): :func:`prex_ctrl.hil.over_links.run_over_links`. ``--links tcp`` uses loopback TCP with
-CURVE keys made for the run, ``--actuator can`` a python-can bus between the processes, and
-``--links in-process`` the single-process loop (:func:`run_closed_loop`); lock-stepped, all
-give the same figures for the same seed.
+The plant runs in two parts (docs/plant.md): the open-loop stream (atmosphere, AO loops and
+their telemetry, pistons, vibrations) is computed once per open-loop configuration and seed,
+in parallel worker processes (or on a Dask cluster, ``--scheduler``), into a store reused by
+every later run (docs/stream_format.md); every mode of every setting then runs only the
+closed part (delay lines, fringe tracker) on it. By default each setting's three modes run
+in process (:func:`run_closed_loop`), the settings side by side. ``--links ipc`` runs the
+plant's closed part with its emulated RTC and delay-line node in a separate process that
+meets the production controller only on the real-time links (ZeroMQ ipc, the actuator on
+ZeroMQ): :func:`prex_ctrl.hil.over_links.run_over_links`; ``--links tcp`` uses loopback TCP
+with CURVE keys made for the run, ``--actuator can`` a python-can bus between the processes.
+Lock-stepped, all give the same tables for the same seed (the links round the setpoints to
+1 nm).
 """
 
 from __future__ import annotations
@@ -39,9 +45,11 @@ def register(commands: argparse._SubParsersAction) -> None:
             "with python-control on the open-loop spectra. Prints the residual OPD rms per baseline "
             "and the time within lambda/4 at 2.2 um. Without --config it runs the embedded "
             "vlti_gravity preset with the bright (1 kHz) and the faint (100 Hz) fringe tracker. "
-            "The plant (with an emulated AO RTC and delay-line node) runs in its own process and "
-            "meets the production controller only on the real-time links, lock-stepped, so the "
-            "figures are those of the in-process loop of the same seed (--links in-process)."
+            "What the delay lines cannot change (atmosphere, AO telemetry) is computed once into a "
+            "stream reused by every mode and later run ($PREX_STREAM_DIR, default ~/.cache/prex/streams). "
+            "With --links ipc/tcp the plant (with an emulated AO RTC and delay-line node) runs in its "
+            "own process and meets the production controller only on the real-time links, lock-stepped: "
+            "the same tables as the default in-process loop."
         ),
     )
     parser.add_argument("--config", help="preset name or TOML file (default: bright and faint vlti_gravity)")
@@ -77,9 +85,12 @@ class _Progress:
 
     def stream(self, label: str):
         def report(p) -> None:
-            eta = "" if not np.isfinite(p.eta_s) else f", ETA {p.eta_s:.0f} s"
-            print(f"\r{label}: open-loop stream {p.frames_done}/{p.frames_total} AO frames "
-                  f"({p.workers} workers, {p.elapsed_s:.0f} s{eta})   ", end="", file=sys.stderr, flush=True)
+            if p.frames_done == 0:
+                doing = f"starting {p.workers} worker(s): imports, phase screens, AO calibration"
+            else:
+                doing = f"{p.frames_done}/{p.frames_total} AO frames, ETA {p.eta_s:.0f} s"
+            print(f"\r{label}: open-loop stream: {doing} ({p.elapsed_s:.0f} s)   ", end="",
+                  file=sys.stderr, flush=True)
         return report
 
     def mode(self, label: str):

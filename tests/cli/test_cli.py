@@ -76,7 +76,7 @@ def test_hil_smoke_over_the_links(tmp_path):
     """The shortest real `prex hil`: plant processes and the controller over ipc, three modes."""
     config = tmp_path / "two_uts.toml"
     config.write_text(TWO_UTS_TOML)
-    result = prex("hil", "--config", str(config), "--seconds", "5", "--json")
+    result = prex("hil", "--config", str(config), "--seconds", "5", "--links", "ipc", "--json")
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout)[str(config)]
     assert summary["config"] == "two_uts" and summary["baselines"] == ["U1U2"]

@@ -1,0 +1,48 @@
+"""A first run that cannot fail: an empty numba cache and two busy CPU hogs beside `prex hil`.
+
+Slow (minutes: every kernel is compiled on a loaded machine). The run goes over the links,
+where plant and controller must find each other while the controller compiles: the start-up
+handshake waits for as long as the other process lives, with no fixed timeout to run out.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+TWO_UTS_TOML = """base = "vlti_gravity"
+
+[[array.telescopes]]
+name = "U1"
+x_m = -9.925
+y_m = -20.335
+
+[[array.telescopes]]
+name = "U2"
+x_m = 14.887
+y_m = 30.502
+"""
+
+
+@pytest.mark.slow
+def test_prex_hil_succeeds_with_an_empty_numba_cache_beside_two_cpu_hogs(tmp_path):
+    config = tmp_path / "two_uts.toml"
+    config.write_text(TWO_UTS_TOML)
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba-cache"), PREX_STREAM_DIR=str(tmp_path / "streams"))
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        run = subprocess.run([sys.executable, "-m", "prex_ctrl.cli", "hil", "--config", str(config),
+                              "--seconds", "6", "--links", "ipc", "--json"],
+                             capture_output=True, text=True, timeout=3600, env=env)
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
+    assert run.returncode == 0, run.stderr[-4000:]
+    assert "numba kernels: ready" in run.stderr and "Traceback" not in run.stderr
+    assert any((tmp_path / "numba-cache").rglob("*.nbi")), "the kernels were not compiled into the fresh cache"
+    modes = json.loads(run.stdout)[str(config)]["modes"]
+    assert modes["prex+woofer"]["rms_nm"][0] < modes["open"]["rms_nm"][0]
