@@ -139,3 +139,26 @@ def test_a_failing_worker_leaves_no_partial_stream(root, monkeypatch):
         ensure_stream(cfg, root=root, jobs=1)
     assert not list(root.glob("*.partial-*"))
     assert find_stream(root, cfg, cfg.simulation.seed) is None
+
+
+def test_a_dask_cluster_computes_the_same_stream(tmp_path):
+    """The same tasks on a Dask cluster (two worker processes on this host) write the same numbers."""
+    from distributed import LocalCluster
+
+    cfg = load_plant_config("vlti_gravity", overrides={"simulation.duration_s": 0.2, "array.telescopes": [
+        {"name": "U1", "x_m": -9.925, "y_m": -20.335}, {"name": "U2", "x_m": 14.887, "y_m": 30.502}],
+        "vibrations.broadband_rms_m": 30e-9})
+    local = ensure_stream(cfg, root=tmp_path / "local", jobs=1)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                      host="127.0.0.1") as cluster:
+        remote = ensure_stream(cfg, root=tmp_path / "dask", scheduler=cluster.scheduler_address)
+    assert remote.key == local.key
+    for name in ("piston_m", "vibration_m", "residual_slopes", "commands", "interaction_matrix"):
+        assert np.array_equal(local.array(name), remote.array(name), equal_nan=True), name
+
+
+def test_an_unreachable_scheduler_is_named(tmp_path):
+    cfg = load_plant_config("vlti_gravity", overrides={"simulation.duration_s": 0.1})
+    with pytest.raises(ValueError, match=r"--scheduler tcp://127.0.0.1:9: cannot connect"):
+        ensure_stream(cfg, root=tmp_path, scheduler="tcp://127.0.0.1:9", scheduler_timeout_s=1.0)
+    assert not list(tmp_path.glob("*.partial-*"))

@@ -1,0 +1,31 @@
+"""Real-time HIL soaks: the closed part at 1 kHz on a stream read from disk, 4 UTs, for 10 min and 1 h.
+
+Slow (the run lasts what it says, and the 1-h stream takes ~26 GB under ``$PREX_STREAM_DIR``).
+They check behaviour only: every AO frame the plant published reached the receiver as a
+complete frame set, and the plant ran its whole schedule. The tick lateness against a bare
+sleep loop is the benchmark's figure (``benchmarks/bench_realtime_hil.py``, which these reuse).
+"""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_realtime_hil.py"
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("bench_realtime_hil", BENCH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seconds", [600.0, 3600.0], ids=["10min", "1h"])
+def test_realtime_closed_part_on_a_stream_drops_no_frame(seconds):
+    result = _bench().run_case("9x9", seconds, None)
+    assert result["frames_published"] == round(seconds * result["ao_hz"])
+    assert result["frames_dropped"] == 0, result
+    assert result["plant_tick_lateness"]["n"] == round(seconds * result["clock_hz"])
