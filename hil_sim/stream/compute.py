@@ -36,6 +36,7 @@ from hil_sim import plant_models as models
 from hil_sim.config import PlantConfig
 from hil_sim.plant_models import SeedStreams
 from hil_sim.stream.store import StreamLayout, StreamStore, default_root, find_stream
+from hil_sim.worker_env import single_threaded_blas_workers
 
 #: How often the caller looks at the workers' progress, s.
 _POLL_S = 0.5
@@ -223,7 +224,8 @@ def _run_local(args: list[tuple], workers: int, store: StreamStore, layout: Stre
             _report(store, layout, 1, t0, progress)
         return
     ctx = multiprocessing.get_context("spawn")  # no forked numba/BLAS state, as prex survey
-    pool = ctx.Pool(workers, initializer=_ignore_sigint)
+    with single_threaded_blas_workers():
+        pool = ctx.Pool(workers, initializer=_ignore_sigint)
     try:
         pending = [pool.apply_async(compute_telescope, a) for a in args]
         store.array("vibration_m")[...] = _vibration_series(config, seed, layout.n_ticks)

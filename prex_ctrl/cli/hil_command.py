@@ -137,8 +137,9 @@ def run(args: argparse.Namespace) -> int:
                  else f"reused from {streams[label].path.parent}") + " " * 20, file=sys.stderr, flush=True)
     record_dirs = {label: None if not args.report else Path(args.report) / _slug(label) / "telemetry"
                    for label in configs}
-    if args.links == "in-process" and len(configs) > 1:
-        # The settings share the stream and nothing else: one process each, side by side.
+    if args.links == "in-process":
+        # The settings share the stream and nothing else: one process each, side by side
+        # (one alone runs in a worker too, for its single-threaded BLAS).
         from prex_ctrl.hil.parallel_settings import SettingJob, compare_settings
 
         jobs = [SettingJob(label, config, str(streams[label].path),

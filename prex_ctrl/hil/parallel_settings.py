@@ -2,7 +2,8 @@
 
 The settings of ``prex hil`` (bright and faint fringe tracker) share one open-loop stream and
 nothing else: each compares its three modes in process (:func:`compare_modes` on the
-stream) in a worker of its own (*spawn*), so two cores run the two settings side by side.
+stream) in a worker of its own (*spawn*, single-threaded BLAS:
+:mod:`hil_sim.worker_env`), so two cores run the two settings side by side.
 The workers send their progress and results back on a queue; Ctrl-C ends them with the
 command (they ignore SIGINT and are terminated).
 """
@@ -17,6 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from hil_sim.config import PlantConfig
+from hil_sim.worker_env import single_threaded_blas_workers
 from prex_ctrl.hil.in_process import ClosedLoopResult, compare_modes
 
 
@@ -83,7 +85,8 @@ def compare_settings(jobs: list[SettingJob], seconds: float, seed: int | None = 
                 job = waiting.pop(0)
                 p = ctx.Process(target=_worker, args=(out, job, seconds, seed), name=f"prex-hil-{job.label}",
                                 daemon=True)
-                p.start()
+                with single_threaded_blas_workers():
+                    p.start()
                 running[job.label] = p
             try:
                 kind, label, *payload = out.get(timeout=0.5)
