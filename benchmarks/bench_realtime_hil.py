@@ -68,8 +68,19 @@ def quantiles_us(lateness_s: np.ndarray) -> dict:
             "p99.9_us": float(q[3]), "max_us": float(v.max()), "over_1ms": int(np.sum(v > 1000.0))}
 
 
-def bare_loop(n_ticks: int, dt_s: float, start_perf: float, out_path: str) -> None:
-    """Child: the plant's tick schedule with nothing to do; each tick's start lateness to ``out_path``."""
+def bare_loop(n_ticks: int, dt_s: float, start_path: str, out_path: str) -> None:
+    """Child: the plant's tick schedule with nothing to do; each tick's start lateness to ``out_path``.
+
+    Started before the plant's first tick (its start-up is not counted), it waits for the
+    plant's first scheduled tick time (``time.perf_counter`` is the system-wide monotonic
+    clock) in ``start_path``.
+    """
+    parent = multiprocessing.parent_process()
+    while not (Path(start_path).is_file() and Path(start_path).stat().st_size):
+        if parent is not None and not parent.is_alive():
+            return
+        time.sleep(0.001)
+    start_perf = float(Path(start_path).read_text())
     lateness = np.empty(n_ticks)
     for tick in range(n_ticks):
         target = start_perf + tick * dt_s
@@ -95,15 +106,19 @@ def plant_side(config: PlantConfig, seconds: float, stream_path: str, out_path: 
 
         def idle_until(t_perf: float, t_sim: float) -> None:
             if ticks[0] == 0:
-                Path(start_path).write_text(repr(t_perf))  # the bare loop starts on the same schedule
+                # The bare loop runs the same schedule (written whole, then renamed: read only complete).
+                Path(start_path + ".tmp").write_text(repr(t_perf))
+                Path(start_path + ".tmp").rename(start_path)
             idle(t_perf, t_sim)
             if ticks[0] < n_ticks:
                 lateness[ticks[0]] = time.perf_counter() - t_perf
             ticks[0] += 1
 
         pn._idle_until = idle_until
+        cpu0 = time.process_time()
         run = pn.run(seconds)
-        np.savez(out_path, lateness_s=lateness, published=run.publish_ns.size, wall_s=run.wall_s,
+        cpu = time.process_time() - cpu0
+        np.savez(out_path, lateness_s=lateness, published=run.publish_ns.size, wall_s=run.wall_s, cpu_s=cpu,
                  counters=json.dumps(run.counters, default=str))
 
 
@@ -151,27 +166,26 @@ def run_case(case: str, seconds: float, root: str | None) -> dict:
             until = time.monotonic() + 0.25
             while time.monotonic() < until and not act.in_sync():
                 act.poll_status(timeout_s=0.01)
-        bare = None
+        bare = ctx.Process(target=bare_loop, args=(n_ticks, 1.0 / config.simulation.clock_rate_hz, start, bare_out),
+                           daemon=True)
+        bare.start()
         counters_seen: list[int] = []
         setpoint = np.zeros(len(names))
         while plant.is_alive():
-            if bare is None and Path(start).is_file() and Path(start).stat().st_size:
-                bare = ctx.Process(target=bare_loop, args=(n_ticks, 1.0 / config.simulation.clock_rate_hz,
-                                                           float(Path(start).read_text()), bare_out), daemon=True)
-                bare.start()
             event = rtc.receive(0.01)
             if isinstance(event, FrameSet):
                 counters_seen.append(event.frame_counter)
                 act.send(setpoint, now_s=time.monotonic())
             act.poll_status(timeout_s=0.0)
         plant.join()
-        if bare is not None:
-            bare.join()
+        bare.join(timeout=seconds + 60.0)
         rtc_counters = rtc.counters()
         rtc.close()
         act.close()
         side = np.load(plant_out)
-        bare_lateness = np.load(bare_out) if bare is not None else np.array([])
+        bare_lateness = np.load(bare_out) if Path(bare_out).is_file() else np.array([])
+        if bare.is_alive():
+            bare.terminate()
     published = int(side["published"])
     seen = np.unique(counters_seen)
     return {
@@ -182,7 +196,9 @@ def run_case(case: str, seconds: float, root: str | None) -> dict:
         "frames_dropped": published - int(np.sum(seen < published)),
         "plant_tick_lateness": quantiles_us(side["lateness_s"]),
         "bare_loop_tick_lateness": quantiles_us(bare_lateness),
-        "plant_wall_s": float(side["wall_s"]), "load_before": load_before, "load_after": os.getloadavg(),
+        "plant_wall_s": float(side["wall_s"]),
+        # CPU the plant process used per second of real time: what it needs of one core.
+        "plant_cpu_per_real_s": round(float(side["cpu_s"]) / seconds, 3), "load_before": load_before, "load_after": os.getloadavg(),
         "cpus": os.cpu_count(), "rtc_counters": rtc_counters,
     }
 
