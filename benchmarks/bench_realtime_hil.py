@@ -34,7 +34,6 @@ Prints one JSON object per case (and writes it with ``--json FILE``).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import multiprocessing
 import os

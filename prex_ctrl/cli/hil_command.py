@@ -122,16 +122,16 @@ def run(args: argparse.Namespace) -> int:
     configs: dict[str, object] = {
         label: load_plant_config(source, overrides={"simulation.duration_s": args.seconds})
         for label, source in settings.items()}
-    compile_kernels(next(iter(configs.values())))
     progress = _Progress(3 * len(settings), args.seconds)
+    started_unix_s = time.time()
+    compile_kernels(next(iter(configs.values())))
     streams = {}
     for label, config in configs.items():
         # One stream per open-loop configuration and seed: the settings differ in the fringe
         # tracker only, so the second finds the first's (and a re-run finds both).
-        t0 = time.perf_counter()
         streams[label] = ensure_stream(config, args.seed, scheduler=args.scheduler,
                                        progress=progress.stream(label))
-        computed = time.perf_counter() - t0 > 0.5
+        computed = streams[label].header["created_unix_s"] >= started_unix_s
         print(f"\r{label}: open-loop stream {streams[label].key} "
               + (f"computed ({streams[label].header.get('compute_s', float('nan')):.1f} s)" if computed
                  else f"reused from {streams[label].path.parent}") + " " * 20, file=sys.stderr, flush=True)

@@ -23,9 +23,9 @@ from hil_sim.config import PlantConfig
 def compile_kernels(config: PlantConfig, stream: TextIO | None = sys.stderr) -> float:
     """Compile (or load from numba's cache) every kernel of a HIL run on ``config``; wall time, s.
 
-    Runs the whole plant for one tick on two telescopes, the two-stage controller for a
-    frame and a throwaway P-REx pipeline to its
-    first wind fit on a synthetic field (as the controller node's own warm-up).
+    Runs the whole plant for one tick on two telescopes, the two-stage controller for one
+    frame and a throwaway P-REx pipeline to its first wind fit on a synthetic field (as the
+    controller node's own warm-up).
     """
     from hil_sim.plant import HILPlant
     from prex_ctrl.estimation.wind_fit_runner import warm_up_slopes
