@@ -8,11 +8,15 @@ Tests reach only this host: the network guard (``tests/network_guard``) refuses 
 socket call that names an address beyond loopback, in this process and, through
 ``PYTHONPATH``, in every Python process a test starts; a test in whose time such a call was
 recorded fails.
+
+Open-loop streams (hil_sim.stream) that tests and the `prex hil` they start compute go to a
+folder of the test session's, removed at its end, not to the user's cache.
 """
 
 import atexit
 import json
 import os
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -21,6 +25,10 @@ import pytest
 
 for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_name, "1")
+
+if "PREX_STREAM_DIR" not in os.environ:
+    os.environ["PREX_STREAM_DIR"] = tempfile.mkdtemp(prefix="prex-test-streams-")
+    atexit.register(shutil.rmtree, os.environ["PREX_STREAM_DIR"], True)
 
 GUARD_DIR = Path(__file__).resolve().parent / "network_guard"
 sys.path.insert(0, str(GUARD_DIR))
