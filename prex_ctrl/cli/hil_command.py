@@ -117,6 +117,13 @@ def _slug(label: str) -> str:
     return Path(label).stem if label.endswith(".toml") else label
 
 
+def _watched(links: str, config) -> dict:
+    """Over ipc, the controller's status goes to the config's ``links.status_endpoint`` (if an
+    ipc one), where ``prex monitor --config`` of the same file subscribes."""
+    endpoint = config.links.status_endpoint
+    return {"status_endpoint": endpoint} if links == "ipc" and endpoint.startswith("ipc://") else {}
+
+
 def _runner(links: str, actuator: str, record_dir: Path | None):
     """One mode's run for ``--links``; the open-loop run records its telemetry to ``record_dir``."""
     if links == "in-process":
@@ -128,6 +135,6 @@ def _runner(links: str, actuator: str, record_dir: Path | None):
 
     def one_mode(config, mode, *args, step_observer=None, **kwargs):
         record = str(record_dir) if (record_dir is not None and mode == MODE_OPEN) else None
-        return run(config, mode, *args, record_dir=record, **transport, **kwargs)
+        return run(config, mode, *args, record_dir=record, **transport, **_watched(links, config), **kwargs)
 
     return one_mode

@@ -11,6 +11,7 @@ from prex_ctrl.cli import hil_command, wind_command
 from prex_ctrl.cli import run_command
 from prex_ctrl.cli import layers_command, replay_command, tune_command
 from prex_ctrl.cli import survey_command
+from prex_ctrl.cli import monitor_command
 
 DESCRIPTION = """\
 prex-ctrl: P-REx fringe stabilisation for long-baseline interferometers.
@@ -30,6 +31,7 @@ examples:
   prex replay run_U1.npz run_U2.npz --report figs   P-REx offline vs the FT and the truth
   prex tune --config fringe_tracker_faint --report tuning   woofer gain and P-REx crossover
   prex survey nights/ --csv survey.csv   wind, layers, usable? for every file and ESO folder
+  prex monitor --config site.toml   a live page of the running controller on http://127.0.0.1:5006/
 """
 
 
@@ -48,6 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     replay_command.register(commands)
     tune_command.register(commands)
     survey_command.register(commands)
+    monitor_command.register(commands)
     return parser
 
 

@@ -53,11 +53,13 @@ def _free_udp_port() -> int:
 
 
 def private_links(config: PlantConfig, directory: Path, transport: Transport = "ipc",
-                  actuator: str = "zmq") -> PlantConfig:
+                  actuator: str = "zmq", status_endpoint: str | None = None) -> PlantConfig:
     """``config`` with endpoints of its own under ``directory`` (ipc) or on free loopback ports (tcp).
 
     TCP endpoints get CURVE keys made for the run (server, client; the client authorised);
-    ipc endpoints are plain, which the security policy allows only there.
+    ipc endpoints are plain, which the security policy allows only there. ``status_endpoint``
+    (an ``ipc://`` one, with ``transport="ipc"``) replaces the private status endpoint: a
+    display watches the run there.
     """
     names = ("telemetry", "static", "status", "dl-command", "dl-status")
     if transport == "ipc":
@@ -78,6 +80,10 @@ def private_links(config: PlantConfig, directory: Path, transport: Transport = "
             authorized_clients_dir=str(clients))
     else:
         raise ValueError(f"transport must be 'ipc' or 'tcp', got {transport!r}")
+    if status_endpoint is not None:
+        if transport != "ipc" or not status_endpoint.startswith("ipc://"):
+            raise ValueError(f"status_endpoint {status_endpoint!r}: a run's status is plain, on ipc only")
+        ep["status"] = status_endpoint
     can = config.links.can
     if actuator == "can" and can.interface == "virtual":
         # python-can's virtual bus does not leave its process.
@@ -110,6 +116,7 @@ def run_over_links(
     start_timeout_s: float | None = None,
     record_dir: str | None = None,
     plant_options: dict | None = None,
+    status_endpoint: str | None = None,
 ) -> ClosedLoopResult:
     """One closed-loop mode with the plant in a child process and the controller here.
 
@@ -130,6 +137,9 @@ def run_over_links(
     plant_options : dict, optional
         Further arguments of :class:`hil_sim.nodes.plant_node.PlantNode` (picklable), e.g.
         ``answer_timeout_s`` or ``rtc_options={"faults": MessageFaults(...)}`` for fault injection.
+    status_endpoint : str, optional
+        Publish the controller's status there (an ``ipc://`` endpoint, ``transport="ipc"``)
+        rather than on a private one, for ``prex monitor`` (:func:`private_links`).
 
     Returns
     -------
@@ -153,7 +163,7 @@ def run_over_links(
 
     start_timeout_s = float(config.links.start_timeout_s if start_timeout_s is None else start_timeout_s)
     with tempfile.TemporaryDirectory(prefix="prex-hil-") as tmp:
-        run_config = private_links(config, Path(tmp), transport, actuator)
+        run_config = private_links(config, Path(tmp), transport, actuator, status_endpoint)
         result_path = str(Path(tmp) / "plant.npz")
         ctx = multiprocessing.get_context("spawn")
         plant = ctx.Process(target=plant_process_main, name="prex-hil-plant",

@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
+from itertools import combinations
 
 import numpy as np
 
@@ -44,6 +45,7 @@ from prex_ctrl.estimation.pipeline import PrexPipeline
 from prex_ctrl.estimation.wind_fit_runner import warm_up_slopes
 from prex_ctrl.runtime.assembly import actuator_options, geometry_from_static, make_controller, make_pipeline
 from prex_ctrl.runtime.status import PROTOCOL, ControllerLog, StatusPublisher, status_message
+from prex_ctrl.runtime.status_series import ResidualOpdSeries, display_fields
 
 __all__ = ["FIT_HISTORY_UNRECORDED", "PROTOCOL", "ControllerLog", "ControllerNode", "RTCRestartError",
            "static_changes"]
@@ -172,6 +174,11 @@ class ControllerNode:
         self._last_setpoints = np.zeros(len(self.names))
         self._last_pistons = np.zeros(len(self.names))
         self._started = False
+        # What a live display needs beyond the base status (prex_ctrl/runtime/status_series.py).
+        self.residual = ResidualOpdSeries([f"{a}-{b}" for a, b in combinations(self.names, 2)],
+                                          config.fringe_tracker.rate_hz, links.status_rate_hz,
+                                          config.fringe_tracker.wavelength_m)
+        self._positions: dict = {}
 
     # ------------------------------------------------------------------ start-up
 
@@ -208,6 +215,7 @@ class ControllerNode:
         acted = False
         if isinstance(event, FringeWireMeasurement):
             self.controller.on_fringe_measurement(event.opd_m)
+            self.residual.add(event.opd_m)
         elif isinstance(event, FrameSet):
             self._on_frame_set(event)
             acted = True
@@ -216,7 +224,7 @@ class ControllerNode:
             self.frozen = True
             self.freezes += 1
             self.actuator.hold("telemetry stalled")
-        self.actuator.poll_status(timeout_s=0.0)
+        self._positions = self.actuator.poll_status(timeout_s=0.0)
         if self.publisher.due(now):
             self.publisher.publish(self.status())
         return acted
@@ -356,9 +364,19 @@ class ControllerNode:
                     "freezes": self.freezes, "rtc restarts": self.rtc_restarts,
                     "alarms": list(self.actuator.alarms),
                     "controller": self.controller.counters, "wind fits": self.wind_fit_counters()}
-        return status_message(names=self.names, estimates=self.pipeline.estimates, pistons_m=self._last_pistons,
-                              lines=self.actuator.lines, setpoints_m=self._last_setpoints,
-                              frame_counter=self.last_counter, verdict=self.verdict(), counters=counters)
+        message = status_message(names=self.names, estimates=self.pipeline.estimates, pistons_m=self._last_pistons,
+                                 lines=self.actuator.lines, setpoints_m=self._last_setpoints,
+                                 frame_counter=self.last_counter, verdict=self.verdict(), counters=counters)
+        message.update(self._display_fields())
+        return message
+
+    def _display_fields(self) -> dict:
+        """Mode, time, Kalman state, delay lines against stroke, residual OPD (docs/protocol.md section 6)."""
+        limiter = self.controller.limiter
+        time_s = None if self.last_frame_index is None else self.last_frame_index / self.frame_rate_hz
+        return display_fields(mode=self.mode, time_s=time_s, names=self.names, kalman=self.pipeline.kalman,
+                              lines=self.actuator.lines, positions=self._positions, centre_m=limiter.centre_m,
+                              stroke_m=limiter.stroke_m, residual=self.residual)
 
     def wind_fit_counters(self) -> dict:
         """Where the wind fits ran, how many, how many fell back inline, the longest wait (s)."""

@@ -1,0 +1,373 @@
+"""The monitor's page: one Bokeh document per browser tab, refreshed from a :class:`MonitorState`.
+
+What it shows (docs/user_guide.md, "Watching a run"):
+
+- a banner: live / stale / silent with the age of the last message, then the controller's
+  verdict, mode and frame; stale or silent, every panel below is greyed and the verdict is
+  given as "last said", never as current;
+- the residual OPD per baseline (the status's decimated series, nm, with the +-lambda/4 band)
+  and its PSD (log-log), with the last second's rms, mean and time within lambda/4;
+- the P-REx wind per telescope (the fit and its errors) and the Kalman state (speed and its
+  1-sigma on the controller's clock, the filter's counts);
+- the gate weight over time, its state and reason;
+- the delay lines' positions and commands against their stroke;
+- the ledgers (received / used / dropped by reason, per telescope, FT, actuator link and the
+  monitor's own) and the alarms.
+
+The page refreshes every :data:`REFRESH_MS` ms; the residual series is streamed (new points
+only), the rest replaced.
+"""
+
+from __future__ import annotations
+
+import html
+import math
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+from bokeh.document import Document
+from bokeh.layouts import column, row
+from bokeh.models import (BoxAnnotation, ColumnDataSource, DataTable, Div, HoverTool, Legend, Range1d,
+                          TableColumn)
+from bokeh.palettes import Category10_10
+from bokeh.plotting import figure
+
+from prex_ctrl.monitor.view_state import MonitorState
+
+__all__ = ["REFRESH_MS", "build_document"]
+
+#: Refresh period of the page, ms (4 Hz).
+REFRESH_MS = 250
+#: Styles of the panels when the data are not live.
+GREYED = {"opacity": "0.35", "filter": "grayscale(100%)"}
+LIVE: dict[str, str] = {"opacity": "1", "filter": "none"}
+_BANNER = {"live": "#e8f5e9", "stale": "#d0d0d0", "silent": "#d0d0d0"}
+_VERDICT = {"ok": "#1b5e20", "waiting": "#8d6e00", "frozen": "#b26a00", "degraded": "#b26a00", "safe": "#b71c1c"}
+
+
+def _colour(k: int) -> str:
+    return Category10_10[k % len(Category10_10)]
+
+
+def _fmt(value: Any, scale: float = 1.0, digits: int = 1) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    return f"{value * scale:.{digits}f}"
+
+
+def build_document(doc: Document, state: MonitorState, ledger: Callable[[], Mapping[str, Any]],
+                   endpoint: str) -> None:
+    """Fill ``doc`` with the monitor's page and refresh it from ``state`` every :data:`REFRESH_MS` ms.
+
+    Parameters
+    ----------
+    doc : bokeh.document.Document
+        A session's document (the server's application handler gives one per tab).
+    state : MonitorState
+        Shared by every tab.
+    ledger : callable
+        The subscriber's ledger of status messages (``received``, ``used``, ``dropped``).
+    endpoint : str
+        The status endpoint watched (shown on the page).
+    """
+    Page(state, ledger, endpoint).attach(doc)
+
+
+class Page:
+    """The models of one tab and their refresh (see the module docstring)."""
+
+    def __init__(self, state: MonitorState, ledger: Callable[[], Mapping[str, Any]], endpoint: str) -> None:
+        self.state = state
+        self.ledger = ledger
+        self.endpoint = endpoint
+        self._run = -1
+        self._sent_index: int | None = None
+        self._baselines: list[str] = []
+        self.banner = Div(name="banner", text="", sizing_mode="stretch_width",
+                          styles={"font-size": "15px", "padding": "6px", "background-color": _BANNER["silent"]})
+
+        # Residual OPD: one column per baseline, streamed.
+        self.residual_source = ColumnDataSource(data={"t": []}, name="residual_source")
+        self.residual_fig = figure(name="residual_fig", title="residual OPD (FT), nm", height=300, width=720,
+                                   x_axis_label="FT time, s", y_axis_label="OPD, nm", tools="pan,wheel_zoom,reset,save")
+        self.quarter_wave = BoxAnnotation(bottom=-np.inf, top=np.inf, fill_alpha=0.08, fill_color="green")
+        self.residual_fig.add_layout(self.quarter_wave)
+        self.residual_fig.add_layout(Legend(click_policy="hide", location="top_left"), "right")
+        self.psd_source = ColumnDataSource(data={"f": []}, name="psd_source")
+        self.psd_fig = figure(name="psd_fig", title="residual OPD PSD", height=300, width=520, x_axis_type="log",
+                              y_axis_type="log", x_axis_label="frequency, Hz", y_axis_label="PSD, nm^2/Hz",
+                              tools="pan,wheel_zoom,reset,save")
+        self.psd_fig.add_layout(Legend(location="bottom_left"))
+        self.stats_source = ColumnDataSource(data={"baseline": [], "rms_nm": [], "mean_nm": [], "within": []},
+                                             name="stats_source")
+        self.stats_table = DataTable(source=self.stats_source, width=520, height=170, index_position=None, columns=[
+            TableColumn(field="baseline", title="baseline"), TableColumn(field="rms_nm", title="rms, nm (1 s)"),
+            TableColumn(field="mean_nm", title="mean, nm"), TableColumn(field="within", title="within lambda/4")])
+
+        # Wind and Kalman.
+        self.wind_source = ColumnDataSource(data={k: [] for k in _WIND_COLUMNS}, name="wind_source")
+        self.wind_table = DataTable(source=self.wind_source, width=720, height=150, index_position=None,
+                                    columns=[TableColumn(field=k, title=t) for k, t in _WIND_COLUMNS.items()])
+        self.kalman_source = ColumnDataSource(data={"t": []}, name="kalman_source")
+        self.kalman_fig = figure(name="kalman_fig", title="Kalman wind speed (band: 1 sigma), m/s", height=240,
+                                 width=720, x_axis_label="controller time, s", y_axis_label="m/s",
+                                 tools="pan,wheel_zoom,reset,save")
+        self.kalman_fig.add_layout(Legend(location="top_left"), "right")
+        self._kalman_names: list[str] = []
+
+        # Gate.
+        self.gate_source = ColumnDataSource(data={"t": [], "w": []}, name="gate_source")
+        self.gate_fig = figure(name="gate_fig", title="gate weight", height=240, width=520,
+                               x_axis_label="controller time, s", y_range=Range1d(-0.05, 1.05),
+                               tools="pan,wheel_zoom,reset,save")
+        self.gate_fig.line("t", "w", source=self.gate_source, line_width=2)
+
+        # Delay lines against stroke.
+        self.lines_source = ColumnDataSource(data={"line": [], "low": [], "high": [], "position": [], "command": []},
+                                             name="lines_source")
+        self.lines_fig = figure(name="lines_fig", title="delay lines: position (bar) and command (x) in the stroke, um",
+                                height=240, width=720, y_range=[], x_axis_label="um", tools="save")
+        self.lines_fig.hbar(y="line", left="low", right="high", height=0.8, source=self.lines_source,
+                            fill_color="#eeeeee", line_color="#999999")
+        self.lines_fig.hbar(y="line", left=0.0, right="position", height=0.4, source=self.lines_source,
+                            fill_color="#1f77b4", line_color=None)
+        self.lines_fig.scatter(x="command", y="line", source=self.lines_source, marker="x", size=12,
+                               color="#d62728", line_width=2)
+        self.lines_fig.add_tools(HoverTool(tooltips=[("line", "@line"), ("position, um", "@position"),
+                                                     ("command, um", "@command"), ("stroke", "@low .. @high")]))
+
+        # Ledgers and alarms.
+        self.ledger_source = ColumnDataSource(data={k: [] for k in _LEDGER_COLUMNS}, name="ledger_source")
+        self.ledger_table = DataTable(source=self.ledger_source, width=520, height=240, index_position=None,
+                                      columns=[TableColumn(field=k, title=t) for k, t in _LEDGER_COLUMNS.items()])
+        self.alarms = Div(name="alarms", text="", width=1240)
+
+        self.panels = column(
+            row(self.residual_fig, self.psd_fig),
+            row(self.wind_table, self.stats_table),
+            row(self.kalman_fig, self.gate_fig),
+            row(self.lines_fig, self.ledger_table),
+            self.alarms, name="panels", styles=dict(GREYED))
+        self.layout = column(self.banner, self.panels, name="monitor")
+
+    def attach(self, doc: Document) -> None:
+        """Put the page in ``doc`` and start its refresh."""
+        doc.title = "prex monitor"
+        doc.add_root(self.layout)
+        self.refresh()
+        doc.add_periodic_callback(self.refresh, REFRESH_MS)
+
+    # ------------------------------------------------------------------ refresh
+
+    def refresh(self) -> None:
+        """Bring every model up to date with the state (the periodic callback)."""
+        fresh = self.state.freshness(time.monotonic())
+        h = self.state.histories()
+        latest = h["latest"]
+        self._banner(fresh, latest, h["messages"])
+        self.panels.styles = dict(LIVE if fresh.state == "live" else GREYED)
+        if latest is None:
+            return
+        if h["run"] != self._run or h["baselines"] != self._baselines:
+            self._new_run(h)
+        self._residual(h)
+        self._psd(h["psd"])
+        self._stats(latest)
+        self._wind(latest)
+        self._kalman(h["kalman"])
+        self.gate_source.data = {"t": [g[0] for g in h["gate"]], "w": [g[1] for g in h["gate"]]}
+        gate = (latest.get("counters") or {}).get("controller", {})
+        self.gate_fig.title.text = (f"gate weight {_fmt(gate.get('gate_weight'), 1, 2)}: "
+                                    f"{gate.get('gate_state', '-')} ({gate.get('gate_reason', '-')})")
+        self._lines(latest)
+        self._ledgers(latest)
+        self._alarms(latest)
+
+    def _banner(self, fresh, latest, messages: int) -> None:
+        if fresh.state == "silent":
+            text = (f"<b>SILENT</b>: no status received yet from <code>{html.escape(self.endpoint)}</code>")
+            colour = _BANNER["silent"]
+        else:
+            verdict = str(latest.get("verdict", "?"))
+            word = verdict.split(":")[0]
+            mode = latest.get("mode", "-")
+            frame = latest.get("frame_counter", "-")
+            if fresh.state == "stale":
+                text = (f"<b>STALE</b>: no status for {fresh.age_s:.1f} s (last message {fresh.age_s:.1f} s ago); "
+                        f"the controller last said <i>{html.escape(verdict)}</i> at frame {frame}, mode {mode}")
+                colour = _BANNER["stale"]
+            else:
+                text = (f"<b>LIVE</b> (last message {fresh.age_s:.1f} s ago) - verdict "
+                        f"<b style='color:{_VERDICT.get(word, '#000')}'>{html.escape(verdict)}</b>, mode {mode}, "
+                        f"frame {frame}")
+                colour = _BANNER["live"]
+            text += f" &nbsp;|&nbsp; {messages} messages from <code>{html.escape(self.endpoint)}</code>"
+        self.banner.text = text
+        self.banner.styles = {**self.banner.styles, "background-color": colour}
+
+    def _new_run(self, h: dict) -> None:
+        """Another run (or the first): new lines for its baselines and telescopes, empty series."""
+        self._run = h["run"]
+        self._baselines = list(h["baselines"])
+        self._sent_index = None
+        fig = self.residual_fig
+        fig.renderers = []
+        fig.legend[0].items = []
+        self.residual_source.data = {"t": [], **{_key(b): [] for b in self._baselines}}
+        self.psd_source.data = {"f": [], **{_key(b): [] for b in self._baselines}}
+        self.psd_fig.renderers = []
+        self.psd_fig.legend[0].items = []
+        for k, b in enumerate(self._baselines):
+            r = fig.line("t", _key(b), source=self.residual_source, color=_colour(k), line_width=1.5)
+            fig.legend[0].items.append((b, [r]))
+            p = self.psd_fig.line("f", _key(b), source=self.psd_source, color=_colour(k), line_width=1.5)
+            self.psd_fig.legend[0].items.append((b, [p]))
+        self._kalman_names = []
+        self.kalman_fig.renderers = []
+        self.kalman_fig.legend[0].items = []
+
+    def _residual(self, h: dict) -> None:
+        run, idx, rows = self.state.residual_after(self._sent_index)
+        if run != self._run or not len(idx):
+            return
+        rate = h["rate_hz"]
+        new = {"t": (idx / rate).tolist()}
+        for k, b in enumerate(self._baselines):
+            new[_key(b)] = (rows[:, k] * 1e9).tolist()
+        keep = max(10, int(self.state.history_s * rate / self.state.decimation) + 2)
+        self.residual_source.stream(new, rollover=keep)
+        self._sent_index = int(idx[-1])
+        wavelength = (h["latest"].get("residual_opd") or {}).get("wavelength_m")
+        if wavelength:
+            self.quarter_wave.bottom, self.quarter_wave.top = -wavelength / 4 * 1e9, wavelength / 4 * 1e9
+
+    def _psd(self, psd: dict | None) -> None:
+        if not psd:
+            return
+        data = {"f": list(psd["freq_hz"])}
+        for k, b in enumerate(self._baselines):
+            data[_key(b)] = [math.nan if v is None or v <= 0 else v * 1e18 for v in psd["psd_m2_hz"][k]]
+        self.psd_source.data = data
+        self.psd_fig.title.text = (f"residual OPD PSD (last {psd['window_s']:.1f} s, "
+                                   f"resolution {psd['resolution_hz']:.1f} Hz)")
+
+    def _stats(self, latest: dict) -> None:
+        stats = (latest.get("residual_opd") or {}).get("stats")
+        if not stats:
+            return
+        self.stats_source.data = {
+            "baseline": self._baselines,
+            "rms_nm": [_fmt(v, 1e9) for v in stats["rms_m"]],
+            "mean_nm": [_fmt(v, 1e9) for v in stats["mean_m"]],
+            "within": [_fmt(v, 100, 0) + " %" for v in stats["within_quarter_wave"]]}
+
+    def _wind(self, latest: dict) -> None:
+        wind = latest.get("wind") or {}
+        kalman = latest.get("kalman") or {}
+        names = sorted(set(wind) | set(kalman))
+        cols: dict[str, list] = {k: [] for k in _WIND_COLUMNS}
+        for name in names:
+            w, kf = wind.get(name, {}), kalman.get(name, {})
+            cols["telescope"].append(name)
+            cols["fit"].append(f"{_fmt(w.get('speed_m_s'), 1, 2)} +- {_fmt(w.get('speed_err_m_s'), 1, 2)} m/s, "
+                               f"{_fmt(w.get('direction_deg'), 1, 1)} +- {_fmt(w.get('direction_err_deg'), 1, 1)} deg")
+            cols["quality"].append(str(w.get("quality", "-")))
+            cols["kalman"].append(f"({_fmt(kf.get('vx_m_s'), 1, 2)}, {_fmt(kf.get('vy_m_s'), 1, 2)}) m/s "
+                                  f"+- ({_fmt(kf.get('sigma_vx_m_s'), 1, 2)}, {_fmt(kf.get('sigma_vy_m_s'), 1, 2)})")
+            cols["filter"].append(f"{'accepted' if kf.get('accepted') else 'rejected'}, "
+                                  f"{kf.get('rejected', '-')} rejected, d = {_fmt(kf.get('mahalanobis'), 1, 2)}"
+                                  + (", layer change" if kf.get("layer_change") else "") if kf else "-")
+        self.wind_source.data = cols
+
+    def _kalman(self, histories: dict[str, list]) -> None:
+        names = sorted(histories)
+        if names != self._kalman_names:
+            self._kalman_names = names
+            self.kalman_fig.renderers = []
+            self.kalman_fig.legend[0].items = []
+            for k, name in enumerate(names):
+                band = self.kalman_fig.varea("t", f"{name}_lo", f"{name}_hi", source=self.kalman_source,
+                                             fill_color=_colour(k), fill_alpha=0.15)
+                r = self.kalman_fig.line("t", f"{name}_v", source=self.kalman_source, color=_colour(k), line_width=2)
+                self.kalman_fig.legend[0].items.append((name, [r, band]))
+        if not names:
+            return
+        # One time axis: the histories are appended together, per status message.
+        t = [p[0] for p in histories[names[0]]]
+        data: dict[str, list] = {"t": t}
+        for name in names:
+            h = histories[name][-len(t):]
+            data[f"{name}_v"] = [p[1] for p in h]
+            data[f"{name}_lo"] = [p[1] - p[3] for p in h]
+            data[f"{name}_hi"] = [p[1] + p[3] for p in h]
+            if len(h) < len(t):  # a filter that began later: pad its start
+                pad = [math.nan] * (len(t) - len(h))
+                for key in (f"{name}_v", f"{name}_lo", f"{name}_hi"):
+                    data[key] = pad + data[key]
+        self.kalman_source.data = data
+
+    def _lines(self, latest: dict) -> None:
+        lines = latest.get("delay_lines") or {}
+        commands = latest.get("commands_m") or {}
+        names = [f"DL{line}" for line in lines]
+        self.lines_source.data = {
+            "line": names,
+            "low": [v["low_m"] * 1e6 for v in lines.values()],
+            "high": [v["high_m"] * 1e6 for v in lines.values()],
+            "position": [math.nan if v["position_m"] is None else v["position_m"] * 1e6 for v in lines.values()],
+            "command": [math.nan if commands.get(line) is None else commands[line] * 1e6 for line in lines]}
+        if list(self.lines_fig.y_range.factors) != names:
+            self.lines_fig.y_range.factors = names
+
+    def _ledgers(self, latest: dict) -> None:
+        counters = latest.get("counters") or {}
+        rows: dict[str, list] = {k: [] for k in _LEDGER_COLUMNS}
+
+        def add(source: str, ledger: Mapping[str, Any]) -> None:
+            dropped = ledger.get("dropped") or {}
+            rows["source"].append(source)
+            rows["received"].append(ledger.get("received", "-"))
+            rows["used"].append(ledger.get("used", "-"))
+            rows["dropped"].append(", ".join(f"{k} {v}" for k, v in dropped.items()) or "0")
+            rows["gaps"].append(ledger.get("gaps", "-"))
+            rows["restarts"].append(ledger.get("restarts", "-"))
+
+        for name, ledger in (counters.get("rtc") or {}).items():
+            if isinstance(ledger, Mapping) and "received" in ledger:
+                add(name, ledger)
+        actuator = counters.get("actuator") or {}
+        status_ledger = actuator.get("status") if isinstance(actuator.get("status"), Mapping) else None
+        if status_ledger is not None and "received" in status_ledger:
+            add("actuator status", status_ledger)
+        add("monitor (this page)", self.ledger())
+        self.ledger_source.data = rows
+
+    def _alarms(self, latest: dict) -> None:
+        counters = latest.get("counters") or {}
+        alarms = list(counters.get("alarms") or [])
+        fits = counters.get("wind fits") or {}
+        sets = (counters.get("rtc") or {}).get("frame sets") or {}
+        ctl = counters.get("controller") or {}
+        actuator = counters.get("actuator") or {}
+        items = "".join(f"<li style='color:#b71c1c'>{html.escape(str(a))}</li>" for a in alarms) or "<li>none</li>"
+        self.alarms.text = (
+            f"<b>alarms</b> ({len(alarms)}):<ul style='margin:2px'>{items}</ul>"
+            f"frame sets completed {sets.get('completed', '-')}, incomplete {sets.get('incomplete', '-')}; "
+            f"freezes {counters.get('freezes', '-')}, RTC restarts {counters.get('rtc restarts', '-')}; "
+            f"stroke hits {ctl.get('stroke_hits', '-')}, slew hits {ctl.get('slew_hits', '-')}; "
+            f"actuator {actuator.get('state', '-')}: {actuator.get('sent', '-')} sent, "
+            f"{actuator.get('retries', '-')} retries, {actuator.get('send failures', '-')} send failures; "
+            f"wind fits {fits.get('fits', '-')} ({fits.get('runner', '-')}, fallbacks {fits.get('fallbacks', '-')})")
+
+
+_WIND_COLUMNS = {"telescope": "telescope", "fit": "P-REx wind fit", "quality": "quality",
+                 "kalman": "Kalman (vx, vy) +- 1 sigma", "filter": "filter"}
+_LEDGER_COLUMNS = {"source": "source", "received": "received", "used": "used", "dropped": "dropped by reason",
+                   "gaps": "gaps", "restarts": "restarts"}
+
+
+def _key(baseline: str) -> str:
+    """A column name for a baseline (``UT1-UT2`` -> ``b_UT1_UT2``)."""
+    return "b_" + "".join(c if c.isalnum() else "_" for c in baseline)
