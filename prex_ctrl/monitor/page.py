@@ -29,14 +29,19 @@ from typing import Any
 import numpy as np
 from bokeh.document import Document
 from bokeh.layouts import column, row
-from bokeh.models import (BoxAnnotation, ColumnDataSource, DataTable, Div, HoverTool, Legend, Range1d,
-                          TableColumn)
+from bokeh.core.validation import silence
+from bokeh.core.validation.warnings import MISSING_RENDERERS
+from bokeh.models import (BoxAnnotation, ColumnDataSource, DataTable, Div, HoverTool, Legend, LegendItem,
+                          Range1d, TableColumn)
 from bokeh.palettes import Category10_10
 from bokeh.plotting import figure
 
 from prex_ctrl.monitor.view_state import MonitorState
 
 __all__ = ["REFRESH_MS", "build_document"]
+
+# The figures get their lines when the first status names the baselines and telescopes.
+silence(MISSING_RENDERERS, True)
 
 #: Refresh period of the page, ms (4 Hz).
 REFRESH_MS = 250
@@ -108,8 +113,9 @@ class Page:
 
         # Wind and Kalman.
         self.wind_source = ColumnDataSource(data={k: [] for k in _WIND_COLUMNS}, name="wind_source")
-        self.wind_table = DataTable(source=self.wind_source, width=720, height=150, index_position=None,
-                                    columns=[TableColumn(field=k, title=t) for k, t in _WIND_COLUMNS.items()])
+        self.wind_table = DataTable(source=self.wind_source, width=720, height=170, index_position=None,
+                                    columns=[TableColumn(field=k, title=t, width=w)
+                                             for (k, t), w in zip(_WIND_COLUMNS.items(), (50, 190, 50, 230, 200))])
         self.kalman_source = ColumnDataSource(data={"t": []}, name="kalman_source")
         self.kalman_fig = figure(name="kalman_fig", title="Kalman wind speed (band: 1 sigma), m/s", height=240,
                                  width=720, x_axis_label="controller time, s", y_axis_label="m/s",
@@ -125,18 +131,20 @@ class Page:
         self.gate_fig.line("t", "w", source=self.gate_source, line_width=2)
 
         # Delay lines against stroke.
-        self.lines_source = ColumnDataSource(data={"line": [], "low": [], "high": [], "position": [], "command": []},
-                                             name="lines_source")
-        self.lines_fig = figure(name="lines_fig", title="delay lines: position (bar) and command (x) in the stroke, um",
-                                height=240, width=720, y_range=[], x_axis_label="um", tools="save")
-        self.lines_fig.hbar(y="line", left="low", right="high", height=0.8, source=self.lines_source,
+        # In per cent of each line's half-range: lines of any stroke on one axis, the limits at +-100.
+        self.lines_source = ColumnDataSource(data={k: [] for k in _LINE_COLUMNS}, name="lines_source")
+        self.lines_fig = figure(name="lines_fig", title="delay lines: position (bar) and command (x), % of stroke",
+                                height=240, width=720, y_range=[], x_range=Range1d(-105, 105),
+                                x_axis_label="% of the half-range around the centre", tools="save")
+        self.lines_fig.hbar(y="line", left=-100.0, right=100.0, height=0.8, source=self.lines_source,
                             fill_color="#eeeeee", line_color="#999999")
-        self.lines_fig.hbar(y="line", left=0.0, right="position", height=0.4, source=self.lines_source,
+        self.lines_fig.hbar(y="line", left=0.0, right="position_pct", height=0.4, source=self.lines_source,
                             fill_color="#1f77b4", line_color=None)
-        self.lines_fig.scatter(x="command", y="line", source=self.lines_source, marker="x", size=12,
+        self.lines_fig.scatter(x="command_pct", y="line", source=self.lines_source, marker="x", size=12,
                                color="#d62728", line_width=2)
-        self.lines_fig.add_tools(HoverTool(tooltips=[("line", "@line"), ("position, um", "@position"),
-                                                     ("command, um", "@command"), ("stroke", "@low .. @high")]))
+        self.lines_fig.text(x=-100.0, y="line", text="label", source=self.lines_source, text_font_size="11px",
+                            text_baseline="bottom", y_offset=-2)
+        self.lines_fig.add_tools(HoverTool(tooltips=[("line", "@line"), ("", "@label")]))
 
         # Ledgers and alarms.
         self.ledger_source = ColumnDataSource(data={k: [] for k in _LEDGER_COLUMNS}, name="ledger_source")
@@ -221,9 +229,9 @@ class Page:
         self.psd_fig.legend[0].items = []
         for k, b in enumerate(self._baselines):
             r = fig.line("t", _key(b), source=self.residual_source, color=_colour(k), line_width=1.5)
-            fig.legend[0].items.append((b, [r]))
+            fig.legend[0].items.append(LegendItem(label=b, renderers=[r]))
             p = self.psd_fig.line("f", _key(b), source=self.psd_source, color=_colour(k), line_width=1.5)
-            self.psd_fig.legend[0].items.append((b, [p]))
+            self.psd_fig.legend[0].items.append(LegendItem(label=b, renderers=[p]))
         self._kalman_names = []
         self.kalman_fig.renderers = []
         self.kalman_fig.legend[0].items = []
@@ -271,13 +279,13 @@ class Page:
         for name in names:
             w, kf = wind.get(name, {}), kalman.get(name, {})
             cols["telescope"].append(name)
-            cols["fit"].append(f"{_fmt(w.get('speed_m_s'), 1, 2)} +- {_fmt(w.get('speed_err_m_s'), 1, 2)} m/s, "
-                               f"{_fmt(w.get('direction_deg'), 1, 1)} +- {_fmt(w.get('direction_err_deg'), 1, 1)} deg")
+            cols["fit"].append(f"{_fmt(w.get('speed_m_s'), 1, 2)}\u00b1{_fmt(w.get('speed_err_m_s'), 1, 2)} m/s "
+                               f"{_fmt(w.get('direction_deg'), 1, 1)}\u00b1{_fmt(w.get('direction_err_deg'), 1, 1)}\u00b0")
             cols["quality"].append(str(w.get("quality", "-")))
-            cols["kalman"].append(f"({_fmt(kf.get('vx_m_s'), 1, 2)}, {_fmt(kf.get('vy_m_s'), 1, 2)}) m/s "
-                                  f"+- ({_fmt(kf.get('sigma_vx_m_s'), 1, 2)}, {_fmt(kf.get('sigma_vy_m_s'), 1, 2)})")
+            cols["kalman"].append(f"({_fmt(kf.get('vx_m_s'), 1, 2)}, {_fmt(kf.get('vy_m_s'), 1, 2)})"
+                                  f"\u00b1({_fmt(kf.get('sigma_vx_m_s'), 1, 2)}, {_fmt(kf.get('sigma_vy_m_s'), 1, 2)}) m/s")
             cols["filter"].append(f"{'accepted' if kf.get('accepted') else 'rejected'}, "
-                                  f"{kf.get('rejected', '-')} rejected, d = {_fmt(kf.get('mahalanobis'), 1, 2)}"
+                                  f"{kf.get('rejected', '-')} rej., d={_fmt(kf.get('mahalanobis'), 1, 2)}"
                                   + (", layer change" if kf.get("layer_change") else "") if kf else "-")
         self.wind_source.data = cols
 
@@ -291,7 +299,7 @@ class Page:
                 band = self.kalman_fig.varea("t", f"{name}_lo", f"{name}_hi", source=self.kalman_source,
                                              fill_color=_colour(k), fill_alpha=0.15)
                 r = self.kalman_fig.line("t", f"{name}_v", source=self.kalman_source, color=_colour(k), line_width=2)
-                self.kalman_fig.legend[0].items.append((name, [r, band]))
+                self.kalman_fig.legend[0].items.append(LegendItem(label=name, renderers=[r, band]))
         if not names:
             return
         # One time axis: the histories are appended together, per status message.
@@ -312,12 +320,16 @@ class Page:
         lines = latest.get("delay_lines") or {}
         commands = latest.get("commands_m") or {}
         names = [f"DL{line}" for line in lines]
-        self.lines_source.data = {
-            "line": names,
-            "low": [v["low_m"] * 1e6 for v in lines.values()],
-            "high": [v["high_m"] * 1e6 for v in lines.values()],
-            "position": [math.nan if v["position_m"] is None else v["position_m"] * 1e6 for v in lines.values()],
-            "command": [math.nan if commands.get(line) is None else commands[line] * 1e6 for line in lines]}
+        data: dict[str, list] = {k: [] for k in _LINE_COLUMNS}
+        for line, v in lines.items():
+            centre, half = 0.5 * (v["low_m"] + v["high_m"]), 0.5 * (v["high_m"] - v["low_m"])
+            position, command = v["position_m"], commands.get(line)
+            data["line"].append(f"DL{line}")
+            data["position_pct"].append(math.nan if position is None else 100 * (position - centre) / half)
+            data["command_pct"].append(math.nan if command is None else 100 * (command - centre) / half)
+            data["label"].append(f"position {_fmt(position, 1e6, 3)} um, command {_fmt(command, 1e6, 3)} um, "
+                                 f"stroke {v['low_m']:.6g} .. {v['high_m']:.6g} m")
+        self.lines_source.data = data
         if list(self.lines_fig.y_range.factors) != names:
             self.lines_fig.y_range.factors = names
 
@@ -362,8 +374,9 @@ class Page:
             f"wind fits {fits.get('fits', '-')} ({fits.get('runner', '-')}, fallbacks {fits.get('fallbacks', '-')})")
 
 
-_WIND_COLUMNS = {"telescope": "telescope", "fit": "P-REx wind fit", "quality": "quality",
-                 "kalman": "Kalman (vx, vy) +- 1 sigma", "filter": "filter"}
+_WIND_COLUMNS = {"telescope": "tel.", "fit": "P-REx wind fit", "quality": "quality",
+                 "kalman": "Kalman (vx, vy) \u00b1 1 sigma", "filter": "Kalman filter"}
+_LINE_COLUMNS = ("line", "position_pct", "command_pct", "label")
 _LEDGER_COLUMNS = {"source": "source", "received": "received", "used": "used", "dropped": "dropped by reason",
                    "gaps": "gaps", "restarts": "restarts"}
 
