@@ -7,6 +7,9 @@
   the real links) it imports no ``drivers``, zmq or python-can either; and the runtime
   loads neither the plant, nor matplotlib, nor the command line.
 - ``hil_sim`` (the plant) may read the controller's configuration, nothing else of it.
+- ``prex_ctrl.monitor`` (the live page) meets the controller only through its status stream:
+  it imports neither the runtime nor the controller's core, nor the plant; and nothing but
+  the command line imports it or the web library (bokeh).
 
 Imports are read from the syntax tree, function-level ones included (a lazy import is still
 a dependency), relative ones resolved; ``importlib.import_module("...")`` with a literal
@@ -101,7 +104,7 @@ def cases(paths: list[Path], known: set[str]) -> list:
             for p in paths]
 
 
-WIRING = ("cli", "hil", "reporting")
+WIRING = ("cli", "hil", "reporting", "monitor")
 PLANT_AND_PLOTS = ("hil_sim", "matplotlib")
 LINKS = ("drivers", "zmq", "can")
 
@@ -118,7 +121,20 @@ def test_controller_core_imports_neither_drivers_nor_the_transports(path):
 
 @pytest.mark.parametrize("path", cases(modules("prex_ctrl", only=("runtime",)), KNOWN_RUNTIME))
 def test_runtime_imports_neither_the_plant_nor_matplotlib_nor_the_wiring(path):
-    assert not offending(path, (*PLANT_AND_PLOTS, "prex_ctrl.cli", "prex_ctrl.hil")), path
+    assert not offending(path, (*PLANT_AND_PLOTS, "prex_ctrl.cli", "prex_ctrl.hil", "prex_ctrl.monitor", "bokeh")), path
+
+
+@pytest.mark.parametrize("path", cases(modules("prex_ctrl", only=("monitor",)), set()))
+def test_the_monitor_reads_only_the_status_stream(path):
+    core = ("prex_ctrl.runtime", "prex_ctrl.estimation", "prex_ctrl.control", "prex_ctrl.design", "prex_ctrl.hil",
+            "prex_ctrl.reporting", "prex_ctrl.cli", "hil_sim", "matplotlib")
+    assert not offending(path, core), path
+
+
+@pytest.mark.parametrize("path", cases([p for p in modules("prex_ctrl", exclude=("cli", "monitor"))]
+                                       + modules("drivers") + modules("hil_sim"), set()))
+def test_only_the_command_line_imports_the_monitor_or_bokeh(path):
+    assert not offending(path, ("prex_ctrl.monitor", "bokeh")), path
 
 
 @pytest.mark.parametrize("path", cases(modules("drivers"), KNOWN_DRIVERS))
@@ -139,7 +155,8 @@ def test_importing_the_runtime_node_loads_neither_the_plant_nor_plots_nor_the_wi
                          timeout=300, check=True).stdout
     loaded = json.loads(out.splitlines()[-1])
     assert "prex_ctrl.runtime.node" in loaded
-    assert [m for m in loaded if within(m, ("hil_sim", "matplotlib", "prex_ctrl.cli", "prex_ctrl.hil"))] == []
+    assert [m for m in loaded if within(m, ("hil_sim", "matplotlib", "prex_ctrl.cli", "prex_ctrl.hil",
+                                            "prex_ctrl.monitor", "bokeh"))] == []
 
 
 WORDING = re.compile(r"DESIGN\.md|\b(?:issue|stop)\s*#?\s*\d+", re.IGNORECASE)
