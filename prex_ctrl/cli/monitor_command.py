@@ -21,7 +21,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         description=(
             "Subscribe to the controller's status stream (links.status_endpoint of the config, with "
             "its [links.security]: CURVE where it says so) and serve one page on "
-            "http://127.0.0.1:PORT/, refreshed four times a second: the residual OPD per baseline "
+            "http://127.0.0.1:PORT/, refreshed 2.5 times a second: the residual OPD per baseline "
             "and its PSD, the P-REx wind and its Kalman state, the gate weight, the ledgers, the "
             "delay lines against their stroke and the alarms. A controller silent for three "
             "status periods (at least 1 s) is shown greyed, with the age of its last message.\n\n"

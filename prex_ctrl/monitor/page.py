@@ -43,11 +43,11 @@ __all__ = ["REFRESH_MS", "build_document"]
 # The figures get their lines when the first status names the baselines and telescopes.
 silence(MISSING_RENDERERS, True)
 
-#: Refresh period of the page, ms (4 Hz).
-REFRESH_MS = 250
+#: Refresh period of the page, ms (2.5 Hz: live to the eye, light on a loaded machine's browser).
+REFRESH_MS = 400
 #: Styles of the panels when the data are not live.
-GREYED = {"opacity": "0.35", "filter": "grayscale(100%)"}
-LIVE: dict[str, str] = {"opacity": "1", "filter": "none"}
+GREYED = {"opacity": "0.3"}
+LIVE = {"opacity": "1"}
 _BANNER = {"live": "#e8f5e9", "stale": "#d0d0d0", "silent": "#d0d0d0"}
 _VERDICT = {"ok": "#1b5e20", "waiting": "#8d6e00", "frozen": "#b26a00", "degraded": "#b26a00", "safe": "#b71c1c"}
 
@@ -90,18 +90,42 @@ class Page:
         self._run = -1
         self._sent_index: int | None = None
         self._baselines: list[str] = []
-        self.banner = Div(name="banner", text="", sizing_mode="stretch_width",
+        self._telescopes: list[str] = []
+        self._lines_built: list[str] | None = None
+        self._shown_messages = 0
+        self.banner = Div(name="banner", text="", width=1240,
                           styles={"font-size": "15px", "padding": "6px", "background-color": _BANNER["silent"]})
 
+        # The panels are built for the run's baselines, telescopes and lines at its first status:
+        # BokehJS takes a new layout well, renderers added to a drawn plot badly.
+        self.panels = column(Div(text="waiting for the controller's first status"), name="panels",
+                             styles=dict(GREYED))
+        self.layout = column(self.banner, self.panels, name="monitor")
+
+    def attach(self, doc: Document) -> None:
+        """Put the page in ``doc`` and start its refresh."""
+        doc.title = "prex monitor"
+        doc.add_root(self.layout)
+        self.refresh()
+        doc.add_periodic_callback(self.refresh, REFRESH_MS)
+
+    def _build(self, baselines: list[str], lines: list[str], wavelength_m: float | None) -> None:
+        """The panels of a run: one line per baseline and per telescope, one bar per delay line."""
+        telescopes = list(dict.fromkeys(n for b in baselines for n in b.split("-")))
         # Residual OPD: one column per baseline, streamed.
         self.residual_source = ColumnDataSource(data={"t": []}, name="residual_source")
         self.residual_fig = figure(name="residual_fig", title="residual OPD (FT), nm", height=300, width=720,
                                    x_axis_label="FT time, s", y_axis_label="OPD, nm", tools="pan,wheel_zoom,reset,save")
-        self.quarter_wave = BoxAnnotation(bottom=-np.inf, top=np.inf, fill_alpha=0.08, fill_color="green")
+        # +-lambda/4 of the FT's wavelength (a status without it: no band).
+        quarter = 0.25 * 1e9 * float(wavelength_m) if wavelength_m else 0.0
+        self.quarter_wave = BoxAnnotation(bottom=-quarter, top=quarter, fill_alpha=0.08, fill_color="green",
+                                          visible=bool(wavelength_m))
         self.residual_fig.add_layout(self.quarter_wave)
         self.residual_fig.add_layout(Legend(click_policy="hide", location="top_left"), "right")
         self.psd_source = ColumnDataSource(data={"f": []}, name="psd_source")
+        # Log axes with explicit ranges, set from each PSD: BokehJS cannot auto-range a log axis without data.
         self.psd_fig = figure(name="psd_fig", title="residual OPD PSD", height=300, width=520, x_axis_type="log",
+                              x_range=Range1d(1.0, 500.0), y_range=Range1d(1e-3, 1e3),
                               y_axis_type="log", x_axis_label="frequency, Hz", y_axis_label="PSD, nm^2/Hz",
                               tools="pan,wheel_zoom,reset,save")
         self.psd_fig.add_layout(Legend(location="bottom_left"))
@@ -121,7 +145,6 @@ class Page:
                                  width=720, x_axis_label="controller time, s", y_axis_label="m/s",
                                  tools="pan,wheel_zoom,reset,save")
         self.kalman_fig.add_layout(Legend(location="top_left"), "right")
-        self._kalman_names: list[str] = []
 
         # Gate.
         self.gate_source = ColumnDataSource(data={"t": [], "w": []}, name="gate_source")
@@ -134,7 +157,7 @@ class Page:
         # In per cent of each line's half-range: lines of any stroke on one axis, the limits at +-100.
         self.lines_source = ColumnDataSource(data={k: [] for k in _LINE_COLUMNS}, name="lines_source")
         self.lines_fig = figure(name="lines_fig", title="delay lines: position (bar) and command (x), % of stroke",
-                                height=240, width=720, y_range=[], x_range=Range1d(-105, 105),
+                                height=240, width=720, y_range=lines, x_range=Range1d(-105, 105),
                                 x_axis_label="% of the half-range around the centre", tools="save")
         self.lines_fig.hbar(y="line", left=-100.0, right=100.0, height=0.8, source=self.lines_source,
                             fill_color="#eeeeee", line_color="#999999")
@@ -152,20 +175,27 @@ class Page:
                                       columns=[TableColumn(field=k, title=t) for k, t in _LEDGER_COLUMNS.items()])
         self.alarms = Div(name="alarms", text="", width=1240)
 
-        self.panels = column(
+        _set(self.residual_source, "data", {"t": [], **{_key(b): [] for b in baselines}})
+        _set(self.psd_source, "data", {"f": [], **{_key(b): [] for b in baselines}})
+        for k, b in enumerate(baselines):
+            r = self.residual_fig.line("t", _key(b), source=self.residual_source, color=_colour(k), line_width=1.5)
+            self.residual_fig.legend[0].items.append(LegendItem(label=b, renderers=[r]))
+            p = self.psd_fig.line("f", _key(b), source=self.psd_source, color=_colour(k), line_width=1.5)
+            self.psd_fig.legend[0].items.append(LegendItem(label=b, renderers=[p]))
+        _set(self.kalman_source, "data", {"t": [], **{f"{n}_{c}": [] for n in telescopes for c in ("v", "lo", "hi")}})
+        for k, name in enumerate(telescopes):
+            band = self.kalman_fig.varea("t", f"{name}_lo", f"{name}_hi", source=self.kalman_source,
+                                         fill_color=_colour(k), fill_alpha=0.15)
+            r = self.kalman_fig.line("t", f"{name}_v", source=self.kalman_source, color=_colour(k), line_width=2)
+            self.kalman_fig.legend[0].items.append(LegendItem(label=name, renderers=[r, band]))
+        self._telescopes = telescopes
+        self._lines_built = list(lines)
+        self.panels.children = [
             row(self.residual_fig, self.psd_fig),
             row(self.wind_table, self.stats_table),
             row(self.kalman_fig, self.gate_fig),
             row(self.lines_fig, self.ledger_table),
-            self.alarms, name="panels", styles=dict(GREYED))
-        self.layout = column(self.banner, self.panels, name="monitor")
-
-    def attach(self, doc: Document) -> None:
-        """Put the page in ``doc`` and start its refresh."""
-        doc.title = "prex monitor"
-        doc.add_root(self.layout)
-        self.refresh()
-        doc.add_periodic_callback(self.refresh, REFRESH_MS)
+            self.alarms]
 
     # ------------------------------------------------------------------ refresh
 
@@ -175,17 +205,19 @@ class Page:
         h = self.state.histories()
         latest = h["latest"]
         self._banner(fresh, latest, h["messages"])
-        self.panels.styles = dict(LIVE if fresh.state == "live" else GREYED)
-        if latest is None:
-            return
-        if h["run"] != self._run or h["baselines"] != self._baselines:
-            self._new_run(h)
+        _set(self.panels, "styles", LIVE if fresh.state == "live" else GREYED)
+        if latest is None or h["messages"] == self._shown_messages:
+            return  # nothing new: no patch to the browser but the banner's age
+        self._shown_messages = h["messages"]
+        lines = [f"DL{line}" for line in latest.get("delay_lines") or {}]
+        if h["run"] != self._run or h["baselines"] != self._baselines or lines != self._lines_built:
+            self._new_run(h, lines)
         self._residual(h)
         self._psd(h["psd"])
         self._stats(latest)
         self._wind(latest)
         self._kalman(h["kalman"])
-        self.gate_source.data = {"t": [g[0] for g in h["gate"]], "w": [g[1] for g in h["gate"]]}
+        _set(self.gate_source, "data", {"t": [g[0] for g in h["gate"]], "w": [g[1] for g in h["gate"]]})
         gate = (latest.get("counters") or {}).get("controller", {})
         self.gate_fig.title.text = (f"gate weight {_fmt(gate.get('gate_weight'), 1, 2)}: "
                                     f"{gate.get('gate_state', '-')} ({gate.get('gate_reason', '-')})")
@@ -215,26 +247,12 @@ class Page:
         self.banner.text = text
         self.banner.styles = {**self.banner.styles, "background-color": colour}
 
-    def _new_run(self, h: dict) -> None:
-        """Another run (or the first): new lines for its baselines and telescopes, empty series."""
+    def _new_run(self, h: dict, lines: list[str]) -> None:
+        """Another run (or the first): panels for its baselines, telescopes and lines, empty series."""
         self._run = h["run"]
         self._baselines = list(h["baselines"])
         self._sent_index = None
-        fig = self.residual_fig
-        fig.renderers = []
-        fig.legend[0].items = []
-        self.residual_source.data = {"t": [], **{_key(b): [] for b in self._baselines}}
-        self.psd_source.data = {"f": [], **{_key(b): [] for b in self._baselines}}
-        self.psd_fig.renderers = []
-        self.psd_fig.legend[0].items = []
-        for k, b in enumerate(self._baselines):
-            r = fig.line("t", _key(b), source=self.residual_source, color=_colour(k), line_width=1.5)
-            fig.legend[0].items.append(LegendItem(label=b, renderers=[r]))
-            p = self.psd_fig.line("f", _key(b), source=self.psd_source, color=_colour(k), line_width=1.5)
-            self.psd_fig.legend[0].items.append(LegendItem(label=b, renderers=[p]))
-        self._kalman_names = []
-        self.kalman_fig.renderers = []
-        self.kalman_fig.legend[0].items = []
+        self._build(self._baselines, lines, (h["latest"].get("residual_opd") or {}).get("wavelength_m"))
 
     def _residual(self, h: dict) -> None:
         run, idx, rows = self.state.residual_after(self._sent_index)
@@ -247,9 +265,6 @@ class Page:
         keep = max(10, int(self.state.history_s * rate / self.state.decimation) + 2)
         self.residual_source.stream(new, rollover=keep)
         self._sent_index = int(idx[-1])
-        wavelength = (h["latest"].get("residual_opd") or {}).get("wavelength_m")
-        if wavelength:
-            self.quarter_wave.bottom, self.quarter_wave.top = -wavelength / 4 * 1e9, wavelength / 4 * 1e9
 
     def _psd(self, psd: dict | None) -> None:
         if not psd:
@@ -257,7 +272,11 @@ class Page:
         data = {"f": list(psd["freq_hz"])}
         for k, b in enumerate(self._baselines):
             data[_key(b)] = [math.nan if v is None or v <= 0 else v * 1e18 for v in psd["psd_m2_hz"][k]]
-        self.psd_source.data = data
+        _set(self.psd_source, "data", data)
+        values = [v for k in range(len(self._baselines)) for v in data[_key(self._baselines[k])] if v == v]
+        if values and data["f"]:
+            self.psd_fig.x_range.start, self.psd_fig.x_range.end = min(data["f"]) / 1.2, max(data["f"]) * 1.2
+            self.psd_fig.y_range.start, self.psd_fig.y_range.end = min(values) / 3, max(values) * 3
         self.psd_fig.title.text = (f"residual OPD PSD (last {psd['window_s']:.1f} s, "
                                    f"resolution {psd['resolution_hz']:.1f} Hz)")
 
@@ -265,11 +284,11 @@ class Page:
         stats = (latest.get("residual_opd") or {}).get("stats")
         if not stats:
             return
-        self.stats_source.data = {
+        _set(self.stats_source, "data", {
             "baseline": self._baselines,
             "rms_nm": [_fmt(v, 1e9) for v in stats["rms_m"]],
             "mean_nm": [_fmt(v, 1e9) for v in stats["mean_m"]],
-            "within": [_fmt(v, 100, 0) + " %" for v in stats["within_quarter_wave"]]}
+            "within": [_fmt(v, 100, 0) + " %" for v in stats["within_quarter_wave"]]})
 
     def _wind(self, latest: dict) -> None:
         wind = latest.get("wind") or {}
@@ -287,26 +306,17 @@ class Page:
             cols["filter"].append(f"{'accepted' if kf.get('accepted') else 'rejected'}, "
                                   f"{kf.get('rejected', '-')} rej., d={_fmt(kf.get('mahalanobis'), 1, 2)}"
                                   + (", layer change" if kf.get("layer_change") else "") if kf else "-")
-        self.wind_source.data = cols
+        _set(self.wind_source, "data", cols)
 
     def _kalman(self, histories: dict[str, list]) -> None:
-        names = sorted(histories)
-        if names != self._kalman_names:
-            self._kalman_names = names
-            self.kalman_fig.renderers = []
-            self.kalman_fig.legend[0].items = []
-            for k, name in enumerate(names):
-                band = self.kalman_fig.varea("t", f"{name}_lo", f"{name}_hi", source=self.kalman_source,
-                                             fill_color=_colour(k), fill_alpha=0.15)
-                r = self.kalman_fig.line("t", f"{name}_v", source=self.kalman_source, color=_colour(k), line_width=2)
-                self.kalman_fig.legend[0].items.append(LegendItem(label=name, renderers=[r, band]))
+        names = [n for n in self._telescopes if n in histories]
         if not names:
             return
-        # One time axis: the histories are appended together, per status message.
-        t = [p[0] for p in histories[names[0]]]
+        # One time axis: the histories are appended together, per status message; the longest has it.
+        t = [p[0] for p in max((histories[n] for n in names), key=len)]
         data: dict[str, list] = {"t": t}
-        for name in names:
-            h = histories[name][-len(t):]
+        for name in self._telescopes:
+            h = histories.get(name, [])[-len(t):] if t else []
             data[f"{name}_v"] = [p[1] for p in h]
             data[f"{name}_lo"] = [p[1] - p[3] for p in h]
             data[f"{name}_hi"] = [p[1] + p[3] for p in h]
@@ -314,12 +324,11 @@ class Page:
                 pad = [math.nan] * (len(t) - len(h))
                 for key in (f"{name}_v", f"{name}_lo", f"{name}_hi"):
                     data[key] = pad + data[key]
-        self.kalman_source.data = data
+        _set(self.kalman_source, "data", data)
 
     def _lines(self, latest: dict) -> None:
         lines = latest.get("delay_lines") or {}
         commands = latest.get("commands_m") or {}
-        names = [f"DL{line}" for line in lines]
         data: dict[str, list] = {k: [] for k in _LINE_COLUMNS}
         for line, v in lines.items():
             centre, half = 0.5 * (v["low_m"] + v["high_m"]), 0.5 * (v["high_m"] - v["low_m"])
@@ -329,9 +338,7 @@ class Page:
             data["command_pct"].append(math.nan if command is None else 100 * (command - centre) / half)
             data["label"].append(f"position {_fmt(position, 1e6, 3)} um, command {_fmt(command, 1e6, 3)} um, "
                                  f"stroke {v['low_m']:.6g} .. {v['high_m']:.6g} m")
-        self.lines_source.data = data
-        if list(self.lines_fig.y_range.factors) != names:
-            self.lines_fig.y_range.factors = names
+        _set(self.lines_source, "data", data)
 
     def _ledgers(self, latest: dict) -> None:
         counters = latest.get("counters") or {}
@@ -354,7 +361,7 @@ class Page:
         if status_ledger is not None and "received" in status_ledger:
             add("actuator status", status_ledger)
         add("monitor (this page)", self.ledger())
-        self.ledger_source.data = rows
+        _set(self.ledger_source, "data", rows)
 
     def _alarms(self, latest: dict) -> None:
         counters = latest.get("counters") or {}
@@ -379,6 +386,12 @@ _WIND_COLUMNS = {"telescope": "tel.", "fit": "P-REx wind fit", "quality": "quali
 _LINE_COLUMNS = ("line", "position_pct", "command_pct", "label")
 _LEDGER_COLUMNS = {"source": "source", "received": "received", "used": "used", "dropped": "dropped by reason",
                    "gaps": "gaps", "restarts": "restarts"}
+
+
+def _set(model: Any, attribute: str, value: Any) -> None:
+    """Assign only a changed value: an unchanged one would still be sent to the browser, redrawn there."""
+    if getattr(model, attribute) != value:
+        setattr(model, attribute, value)
 
 
 def _key(baseline: str) -> str:

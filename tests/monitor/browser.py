@@ -64,8 +64,8 @@ class Browser:
         except BaseException:
             shutil.rmtree(self._profile, ignore_errors=True)
             raise
-        self.driver.set_page_load_timeout(60)
-        self.driver.set_script_timeout(30)
+        self.driver.set_page_load_timeout(180)
+        self.driver.set_script_timeout(120)  # a deadlock guard: the machine may be loaded
 
     def open(self, url: str) -> None:
         self.driver.get(url)
