@@ -46,6 +46,14 @@ def missing() -> str | None:
     return None
 
 
+#: The newest model of a name (a new run rebuilds the panels; the old models may linger a while).
+FIND_JS = """
+const d = window.Bokeh && Bokeh.documents && Bokeh.documents[0];
+const named = d ? [...d._all_models.values()].filter((m) => m.name === arguments[0]) : [];
+const m = named.length ? named[named.length - 1] : null;
+"""
+
+
 class Browser:
     """One headless Chromium with a fresh profile; close() removes it."""
 
@@ -72,25 +80,19 @@ class Browser:
 
     def model(self, name: str, attribute: str):
         """An attribute of the named Bokeh model as the browser holds it (None: no document or model yet)."""
-        return self.driver.execute_script(
-            "const d = window.Bokeh && Bokeh.documents && Bokeh.documents[0];"
-            "if (!d) return null; const m = d.get_model_by_name(arguments[0]);"
-            "return m ? m[arguments[1]] : null;", name, attribute)
+        return self.driver.execute_script(FIND_JS + "return m ? m[arguments[1]] : null;", name, attribute)
 
     def column_lengths(self, source: str) -> dict | None:
         """Length of each column of the named ColumnDataSource in the browser."""
         return self.driver.execute_script(
-            "const d = window.Bokeh && Bokeh.documents && Bokeh.documents[0];"
-            "if (!d) return null; const m = d.get_model_by_name(arguments[0]); if (!m) return null;"
-            "const out = {}; for (const [k, v] of m.data.entries ? m.data.entries() : Object.entries(m.data))"
-            " out[k] = v.length; return out;", source)
+            FIND_JS + "if (!m) return null; const out = {};"
+            "for (const [k, v] of m.data.entries ? m.data.entries() : Object.entries(m.data)) out[k] = v.length;"
+            "return out;", source)
 
     def column(self, source: str, name: str) -> list | None:
         """One column of the named ColumnDataSource in the browser, as a list."""
         return self.driver.execute_script(
-            "const d = window.Bokeh && Bokeh.documents && Bokeh.documents[0];"
-            "if (!d) return null; const m = d.get_model_by_name(arguments[0]); if (!m) return null;"
-            "const c = m.data.get ? m.data.get(arguments[1]) : m.data[arguments[1]];"
+            FIND_JS + "if (!m) return null; const c = m.data.get ? m.data.get(arguments[1]) : m.data[arguments[1]];"
             "return c ? Array.from(c) : null;", source, name)
 
     def text(self) -> str:

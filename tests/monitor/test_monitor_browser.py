@@ -121,7 +121,8 @@ def test_the_page_follows_a_hil_run_and_greys_out_when_it_stops(browser, tmp_pat
         assert "SILENT" in banner and "no status received" in banner
         assert browser.model("panels", "styles")["opacity"] == GREYED["opacity"]
 
-        hil = prex("hil", "--config", str(config), "--seconds", "6", stdout=subprocess.DEVNULL,
+        # Long enough that its first mode (open loop) outlasts the checks; it is ended below.
+        hil = prex("hil", "--config", str(config), "--seconds", "60", stdout=subprocess.DEVNULL,
                    stderr=subprocess.PIPE)
         # Live: the banner says so and the panels are no longer greyed (together: a controller
         # that pauses between statuses, e.g. while it waits for its delay lines, goes stale again).
@@ -132,8 +133,8 @@ def test_the_page_follows_a_hil_run_and_greys_out_when_it_stops(browser, tmp_pat
         lengths = until(lambda: (n := browser.column_lengths("residual_source")) and n.get("t", 0) >= 20 and n,
                         120, "residual points in the browser")
         assert set(lengths) == {"t", "b_U1_U2", "b_U1_U3", "b_U2_U3"}
-        first = lengths["t"]
-        until(lambda: browser.column_lengths("residual_source")["t"] > first, 60, "more residual points")
+        last = browser.column("residual_source", "t")[-1]
+        until(lambda: browser.column("residual_source", "t")[-1] > last, 60, "newer residual points")
         opd = [v for v in browser.column("residual_source", "b_U1_U2") if v is not None]
         assert opd and all(abs(v) < 1e5 for v in opd)  # nm: a residual, not metres nor garbage
         psd = until(lambda: (f := browser.column("psd_source", "f")) and f, 120, "the PSD in the browser")
@@ -144,9 +145,9 @@ def test_the_page_follows_a_hil_run_and_greys_out_when_it_stops(browser, tmp_pat
         assert browser.column("lines_source", "line") == ["DL0", "DL1", "DL2"]
         ledger = browser.column("ledger_source", "source")
         assert {"U1", "U2", "U3", "fringe tracker", "monitor (this page)"} <= set(ledger)
-        text = browser.text()  # rendered, not only received
-        for word in ("messages from", "U1-U2", "U2-U3", "gate weight", "alarms", "fringe tracker", "DL2",
-                     "P-REx wind fit", "within lambda/4"):
+        text = browser.text()  # rendered in the DOM, not only received (plot titles are on canvases)
+        for word in ("messages from", "U1-U2", "U2-U3", "alarms", "fringe tracker", "frame sets completed",
+                     "P-REx wind fit", "within lambda/4", "monitor (this page)"):
             assert word in text, (word, text[:2000])
         browser.screenshot(tmp_path / "live.png")
         assert (tmp_path / "live.png").stat().st_size > 20_000
