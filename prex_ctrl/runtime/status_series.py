@@ -83,7 +83,8 @@ class ResidualOpdSeries:
     wavelength_m : float
         FT wavelength, m: the statistics count the samples with ``|OPD| < wavelength / 4``.
     psd_every_s : float, optional
-        PSD period, s of FT samples (default ``max(2, 3 / status_rate_hz)``).
+        PSD period, s of FT samples (default ``max(PSD_WINDOW_S, 3 / status_rate_hz)``: each sample
+        enters one PSD).
 
     Notes
     -----
@@ -108,7 +109,7 @@ class ResidualOpdSeries:
         self.series_points = min(MAX_SERIES_POINTS, max(2, math.ceil(1.5 * period_s * self.rate_hz / self.decimation)))
         self.capacity = max(int(round(PSD_WINDOW_S * self.rate_hz)), self.series_points * self.decimation,
                             int(round(STATS_WINDOW_S * self.rate_hz)), 8)
-        self.psd_every = max(1, int(round((max(2.0, 3.0 * period_s) if psd_every_s is None else psd_every_s)
+        self.psd_every = max(1, int(round((max(PSD_WINDOW_S, 3.0 * period_s) if psd_every_s is None else psd_every_s)
                                           * self.rate_hz)))
         self.psd_repeat = max(1, int(round(1.5 * period_s * self.rate_hz)))  # carried by >= 1 message
         self._ring = np.full((self.capacity, len(self.baselines)), np.nan)
@@ -148,22 +149,16 @@ class ResidualOpdSeries:
         blocks = min(n // self.decimation, self.series_points)
         if blocks:
             first = (n // self.decimation - blocks) * self.decimation  # index of the first block's first sample
-            x = self._last(n - first)[: blocks * self.decimation]
-            with np.errstate(invalid="ignore"), _quiet_nan_mean():
-                means = np.nanmean(x.reshape(blocks, self.decimation, -1), axis=1)
+            x = self._last(n - first)[: blocks * self.decimation].reshape(blocks, self.decimation, -1)
+            means, _, _, _ = _moments(x, axis=1, quarter_m=0.0)
             out["series"] = {"first_index": int(first), "opd_m": round_sig(means.T)}
         else:
             out["series"] = {"first_index": int(n), "opd_m": [[] for _ in self.baselines]}
         k = min(n, int(round(STATS_WINDOW_S * self.rate_hz)))
         if k:
-            x = self._last(k)
-            finite = np.isfinite(x)
-            with np.errstate(invalid="ignore"), _quiet_nan_mean():
-                mean = np.nanmean(x, axis=0)
-                rms = np.sqrt(np.nanmean(x * x, axis=0))
-            within = np.sum(finite & (np.abs(np.where(finite, x, 0.0)) < 0.25 * self.wavelength_m), axis=0)
+            mean, rms, within, _ = _moments(self._last(k), axis=0, quarter_m=0.25 * self.wavelength_m)
             out["stats"] = {"window_s": k / self.rate_hz, "mean_m": round_sig(mean), "rms_m": round_sig(rms),
-                            "within_quarter_wave": round_sig(within / np.maximum(finite.sum(axis=0), 1))}
+                            "within_quarter_wave": round_sig(within)}
         if n - self._psd_at >= self.psd_every or (self._psd is None and n >= self.psd_every):
             self._psd = self._spectrum()
             self._psd_at = n
@@ -177,35 +172,38 @@ class ResidualOpdSeries:
         x = self._last(n).copy()
         bad = ~np.isfinite(x)
         if bad.any():  # a missing measurement: the baseline's mean (removed by the detrend)
-            with _quiet_nan_mean():
-                fill = np.nan_to_num(np.nanmean(x, axis=0))
-            x[bad] = np.broadcast_to(fill, x.shape)[bad]
+            mean, _, _, _ = _moments(x, axis=0, quarter_m=0.0)
+            x[bad] = np.broadcast_to(np.nan_to_num(mean), x.shape)[bad]
         segment = min(n, max(8, int(round(PSD_SEGMENT_S * self.rate_hz))))
         f, p = welch(x, fs=self.rate_hz, nperseg=segment, axis=0, detrend="constant")
         df = float(f[1] - f[0])
         f, p = f[1:], p[1:]  # the detrended mean's bin carries nothing
         edges = np.geomspace(f[0] * 0.999, f[-1] * 1.001, PSD_BINS + 1)
         which = np.digitize(f, edges) - 1
-        used = np.unique(which)
-        centre = np.array([np.exp(np.mean(np.log(f[which == b]))) for b in used])
-        binned = np.array([p[which == b].mean(axis=0) for b in used])  # (bins, baselines)
+        used, inverse, counts = np.unique(which, return_inverse=True, return_counts=True)
+        centre = np.exp(np.bincount(inverse, weights=np.log(f)) / counts)  # geometric mean of each bin
+        binned = np.zeros((len(used), p.shape[1]))
+        np.add.at(binned, inverse, p)
+        binned /= counts[:, None]  # (bins, baselines)
         return {"index": int(self._count), "window_s": n / self.rate_hz, "resolution_hz": df,
                 "freq_hz": round_sig(centre), "psd_m2_hz": round_sig(binned.T),
                 "variance_m2": round_sig(p.sum(axis=0) * df)}
 
 
-class _quiet_nan_mean:
-    """Silence numpy's "Mean of empty slice" (an all-NaN baseline gives NaN, which is right)."""
+def _moments(x: np.ndarray, axis: int, quarter_m: float) -> tuple[np.ndarray, ...]:
+    """Mean, rms and fraction within ``quarter_m`` of the finite values along ``axis``, and their count.
 
-    def __enter__(self):
-        import warnings
-
-        self._catch = warnings.catch_warnings()
-        self._catch.__enter__()
-        warnings.simplefilter("ignore", RuntimeWarning)
-
-    def __exit__(self, *exc: object) -> None:
-        self._catch.__exit__(*exc)
+    One pass of plain reductions (no NaN-aware functions, no warnings to silence): a slice with
+    no finite value gives NaN.
+    """
+    finite = np.isfinite(x)
+    count = finite.sum(axis=axis)
+    z = np.where(finite, x, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = z.sum(axis=axis) / count
+        rms = np.sqrt((z * z).sum(axis=axis) / count)
+        within = (finite & (np.abs(z) < quarter_m)).sum(axis=axis) / count if quarter_m else None
+    return mean, rms, within, count
 
 
 def display_fields(*, mode: str, time_s: float | None, names: Sequence[str], kalman: Sequence[Any],

@@ -98,7 +98,7 @@ def test_the_psd_is_carried_for_a_short_while_after_each_computation():
         s.add(tones(k / 1000.0))
         if k % 100 == 99:  # a status every 0.1 s of samples
             carried.append("psd" in s.fields())
-    # One every psd_every (2 s = 20 statuses), carried by the message that computed it and the next.
+    # One every psd_every (4 s = 40 statuses), carried by the message that computed it and the next.
     assert sum(carried) == 2 * (8000 // s.psd_every) - 1 or sum(carried) == 2 * (8000 // s.psd_every)
     assert not any(carried[:19])
 
