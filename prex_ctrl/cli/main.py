@@ -16,7 +16,7 @@ from prex_ctrl.cli import hil_command, wind_command
 from prex_ctrl.cli import run_command
 from prex_ctrl.cli import layers_command, replay_command, tune_command
 from prex_ctrl.cli import survey_command
-from prex_ctrl.cli import emulate_command, interrupts
+from prex_ctrl.cli import emulate_command, interrupts, monitor_command
 
 DESCRIPTION = """\
 prex-ctrl: P-REx fringe stabilisation for long-baseline interferometers.
@@ -38,6 +38,7 @@ examples:
   prex survey nights/ --report survey   wind, layers, usable? for every file and ESO folder
   prex emulate rtc --config site.toml    the emulated telescope (AO telemetry, static data, FT) alone
   prex emulate delay-lines --config site.toml   the emulated delay-line node alone
+  prex monitor --config site.toml   a live page of the running controller on http://127.0.0.1:5006/
 
 the same flags everywhere: --report DIR (all files written), --json (one JSON object on
 stdout), --quiet (no progress on stderr), --start-s/--duration-s (the window of the data)
@@ -60,6 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     tune_command.register(commands)
     survey_command.register(commands)
     emulate_command.register(commands)
+    monitor_command.register(commands)
     return parser
 
 

@@ -51,11 +51,13 @@ def _free_tcp_port() -> int:
 
 
 def private_links(config: PlantConfig, directory: Path, transport: Transport = "ipc",
-                  actuator: str = "zmq") -> PlantConfig:
+                  actuator: str = "zmq", status_endpoint: str | None = None) -> PlantConfig:
     """``config`` with endpoints of its own under ``directory`` (ipc) or on free loopback ports (tcp).
 
     TCP endpoints get CURVE keys made for the run (server, client; the client authorised);
-    ipc endpoints are plain, which the security policy allows only there.
+    ipc endpoints are plain, which the security policy allows only there. ``status_endpoint``
+    (an ``ipc://`` one, with ``transport="ipc"``) replaces the private status endpoint: a
+    display watches the run there.
     """
     names = ("telemetry", "static", "status", "dl-command", "dl-status")
     if transport == "ipc":
@@ -78,6 +80,10 @@ def private_links(config: PlantConfig, directory: Path, transport: Transport = "
             authorized_clients_dir=str(clients))
     else:
         raise ValueError(f"transport must be 'ipc' or 'tcp', got {transport!r}")
+    if status_endpoint is not None:
+        if transport != "ipc" or not status_endpoint.startswith("ipc://"):
+            raise ValueError(f"status_endpoint {status_endpoint!r}: a run's status is plain, on ipc only")
+        ep["status"] = status_endpoint
     can = config.links.can
     if actuator == "can" and can.interface == "virtual":
         # python-can's virtual bus does not leave its process; a bus of the run's own, in its
@@ -112,6 +118,7 @@ def run_over_links(
     record_dir: str | None = None,
     plant_options: dict | None = None,
     stream: StreamStore | None = None,
+    status_endpoint: str | None = None,
 ) -> ClosedLoopResult:
     """One closed-loop mode with the plant in a child process and the controller here.
 
@@ -135,6 +142,9 @@ def run_over_links(
     stream : StreamStore, optional
         The open-loop stream of ``config`` and the seed: the plant process then runs only the
         closed part on it (:class:`hil_sim.stream.closed_plant.StreamPlant`), bit-identical.
+    status_endpoint : str, optional
+        Publish the controller's status there (an ``ipc://`` endpoint, ``transport="ipc"``)
+        rather than on a private one, for ``prex monitor`` (:func:`private_links`).
 
     Returns
     -------
@@ -164,7 +174,7 @@ def run_over_links(
         plant_side["stream_path"] = str(stream.path)
     wait_s = math.inf if start_timeout_s is None else float(start_timeout_s)
     with tempfile.TemporaryDirectory(prefix="prex-hil-") as tmp:
-        run_config = private_links(config, Path(tmp), transport, actuator)
+        run_config = private_links(config, Path(tmp), transport, actuator, status_endpoint)
         result_path = str(Path(tmp) / "plant.npz")
         ctx = multiprocessing.get_context("spawn")
         plant = ctx.Process(target=_plant_child, name="prex-hil-plant",
