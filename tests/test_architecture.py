@@ -144,7 +144,8 @@ def test_drivers_import_neither_the_controller_nor_the_plant(path):
 
 @pytest.mark.parametrize("path", cases(modules("hil_sim"), KNOWN_PLANT))
 def test_the_plant_reads_only_the_controller_s_configuration(path):
-    assert [n for n in offending(path, ("prex_ctrl",)) if not within(n, ("prex_ctrl.config",))] == [], path
+    assert [n for n in offending(path, ("prex_ctrl",))
+            if not within(n, ("prex_ctrl.config", "prex_ctrl.child_processes"))] == [], path
 
 
 @pytest.mark.xfail(KNOWN_RUNTIME_LOADS, strict=False, reason="a layering fix made in parallel")

@@ -37,6 +37,7 @@ from hil_sim.config import PlantConfig
 from hil_sim.plant_models import SeedStreams
 from hil_sim.stream.store import StreamLayout, StreamStore, default_root, find_stream
 from hil_sim.worker_env import single_threaded_blas_workers
+from prex_ctrl.child_processes import die_with_parent, sigint_ignored_in_children
 
 #: How often the caller looks at the workers' progress, s.
 _POLL_S = 0.5
@@ -146,9 +147,11 @@ def _vibration_series(config: PlantConfig, seed: int, n_ticks: int) -> np.ndarra
     return out
 
 
-def _ignore_sigint() -> None:
-    # The caller handles Ctrl-C and ends the pool; a worker would only print a traceback.
+def _worker_start(parent_pid: int) -> None:
+    # The caller handles Ctrl-C and ends the pool (a worker would only print a traceback), and
+    # a worker must not outlive a killed caller.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    die_with_parent(parent_pid)
 
 
 def ensure_stream(config: PlantConfig, seed: int | None = None, *, root: str | os.PathLike | None = None,
@@ -224,8 +227,8 @@ def _run_local(args: list[tuple], workers: int, store: StreamStore, layout: Stre
             _report(store, layout, 1, t0, progress)
         return
     ctx = multiprocessing.get_context("spawn")  # no forked numba/BLAS state, as prex survey
-    with single_threaded_blas_workers():
-        pool = ctx.Pool(workers, initializer=_ignore_sigint)
+    with single_threaded_blas_workers(), sigint_ignored_in_children():
+        pool = ctx.Pool(workers, initializer=_worker_start, initargs=(os.getpid(),))
     try:
         pending = [pool.apply_async(compute_telescope, a) for a in args]
         store.array("vibration_m")[...] = _vibration_series(config, seed, layout.n_ticks)

@@ -51,6 +51,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.ndimage import gaussian_filter
 
+from prex_ctrl.child_processes import sigint_ignored_in_children
 from prex_ctrl.estimation.wind_fit import WindEstimate, estimate_wind
 from prex_ctrl.validation import positive_finite
 
@@ -271,23 +272,6 @@ def _single_threaded_blas():
             os.environ.pop(name, None)
 
 
-@contextmanager
-def _sigint_ignored():
-    """Start the worker with SIGINT ignored from its first instruction: an ignored signal stays
-    ignored across exec (Python then installs no KeyboardInterrupt handler), so a Ctrl-C
-    during its start-up gives no traceback from it. Main thread only (else a no-op)."""
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
 class ProcessFitRunner:
     """Fits in a spawned worker process on a shared-memory ring (module docstring).
 
@@ -334,7 +318,7 @@ class ProcessFitRunner:
         self._results: dict[int, FitResult] = {}
         self._tickets = 0
         try:
-            with _single_threaded_blas(), _sigint_ignored():
+            with _single_threaded_blas(), sigint_ignored_in_children():
                 self._process.start()
             child.close()
             if not self._conn.poll(start_timeout_s):

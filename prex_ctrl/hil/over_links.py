@@ -20,12 +20,12 @@ import socket
 import tempfile
 import time
 from collections.abc import Callable
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
+from prex_ctrl.child_processes import die_with_parent, sigint_ignored_in_children
 from prex_ctrl.control.modes import CONTROLLER_MODES, ControllerMode, MODE_OPEN, MODE_PREX_WOOFER
 from prex_ctrl.hil.in_process import (
     ClosedLoopResult,
@@ -180,7 +180,7 @@ def run_over_links(
         plant = ctx.Process(target=_plant_child, name="prex-hil-plant",
                             args=(os.getpid(), run_config, seconds, result_path, seed, record_dir, plant_side),
                             daemon=True)
-        with _sigint_ignored_in_children():
+        with sigint_ignored_in_children():
             plant.start()
         node = None
         t_wall = time.perf_counter()
@@ -257,44 +257,10 @@ def _plant_child(parent_pid: int, *args) -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _die_with_parent(parent_pid)
+    die_with_parent(parent_pid)
     from hil_sim.nodes.plant_node import plant_process_main
 
     plant_process_main(*args)
-
-
-@contextmanager
-def _sigint_ignored_in_children():
-    """Start processes with SIGINT ignored from their first instruction (an ignored signal stays
-    ignored across exec, and Python then installs no KeyboardInterrupt handler): a Ctrl-C
-    during a child's start-up gives no traceback from it. Main thread only (else a no-op)."""
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
-def _die_with_parent(parent_pid: int) -> None:
-    """Ask the kernel for SIGKILL when the parent dies; exit now if it already has."""
-    import ctypes
-    import signal
-    import sys
-
-    if sys.platform.startswith("linux"):
-        pr_set_pdeathsig = 1
-        try:
-            ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGKILL), 0, 0, 0)
-        except (OSError, AttributeError):
-            pass  # no prctl: the controller's clean-up still stops the plant
-    if os.getppid() != parent_pid:
-        os._exit(1)
 
 
 def _stop_child(process: multiprocessing.Process) -> None:

@@ -11,6 +11,7 @@ command (they ignore SIGINT and are terminated).
 from __future__ import annotations
 
 import multiprocessing
+import os
 import queue
 import signal
 import traceback
@@ -19,6 +20,7 @@ from dataclasses import dataclass
 
 from hil_sim.config import PlantConfig
 from hil_sim.worker_env import single_threaded_blas_workers
+from prex_ctrl.child_processes import die_with_parent, sigint_ignored_in_children
 from prex_ctrl.hil.in_process import ClosedLoopResult, compare_modes
 
 
@@ -44,8 +46,9 @@ class SettingJob:
     record_dir: str | None = None
 
 
-def _worker(out: multiprocessing.Queue, job: SettingJob, seconds: float, seed: int | None) -> None:
+def _worker(out: multiprocessing.Queue, job: SettingJob, seconds: float, seed: int | None, parent_pid: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and ends the worker
+    die_with_parent(parent_pid)
     try:
         from hil_sim.stream.store import StreamStore
         from prex_ctrl.control.modes import MODE_OPEN
@@ -83,9 +86,9 @@ def compare_settings(jobs: list[SettingJob], seconds: float, seed: int | None = 
         while waiting or running:
             while waiting and len(running) < limit:
                 job = waiting.pop(0)
-                p = ctx.Process(target=_worker, args=(out, job, seconds, seed), name=f"prex-hil-{job.label}",
-                                daemon=True)
-                with single_threaded_blas_workers():
+                p = ctx.Process(target=_worker, args=(out, job, seconds, seed, os.getpid()),
+                                name=f"prex-hil-{job.label}", daemon=True)
+                with single_threaded_blas_workers(), sigint_ignored_in_children():
                     p.start()
                 running[job.label] = p
             try:
