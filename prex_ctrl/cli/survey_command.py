@@ -93,14 +93,16 @@ def register(commands: argparse._SubParsersAction) -> None:
         ),
         epilog=(
             "output:\n"
-            "  a CSV, one row per source (--csv FILE, default stdout), then a summary on stderr:\n"
-            "  counts, the share of single-layer data, the median |P-REx - site| speed.\n"
-            "  --json prints one object {rows, summary} instead.\n"
+            "  a CSV, one row per source (on stdout, or DIR/survey.csv with --report DIR, which\n"
+            "  also writes survey.json), then a summary on stderr: counts, the share of\n"
+            "  single-layer data, the median |P-REx - site| speed.\n"
+            "  --json prints one object {rows, summary, options} instead.\n"
             "reasons:\n"
             f"  {REASON_OK!r}, {REASON_MULTIPLE!r}, {REASON_SLOW!r},\n"
-            "  'no peak', 'peak at edge', 'fit failed', 'low signal', 'unreadable: ...'\n"
+            "  'no peak', 'peak at edge', 'fit failed', 'low signal' (each followed by the reason\n"
+            "  the data give, e.g. 'no peak: every residual slope ... is NaN'), 'unreadable: ...'\n"
             "examples:\n"
-            "  prex survey nights/2018-06-27 --csv survey.csv\n"
+            "  prex survey nights/2018-06-27 --report survey\n"
             "  prex survey nights --jobs 4 --json > survey.json\n"
             "  prex survey nights --scheduler tcp://10.0.0.5:8786 --write-aot estimates/\n"
         ),
