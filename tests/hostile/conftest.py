@@ -1,8 +1,9 @@
 """One ``prex run`` subprocess among hostile peers, shared by the cases of the suite.
 
-The peers are this test process: an RTC (telemetry PUB, static-data REP), two delay-line
-nodes behind one ZeroMQ link and an engineering display on the status PUB, all written from
-docs/protocol.md (:mod:`tests.hostile.wire`), all on ipc endpoints of a temporary folder.
+The peers: an RTC (telemetry PUB, static-data REP) and an engineering display on the status
+PUB in this test process, two delay-line nodes behind one ZeroMQ link in a process of their
+own, all written from docs/protocol.md (:mod:`tests.hostile.wire`), all on ipc endpoints of
+a temporary folder.
 A frame source thread publishes good frames of both telescopes at the AO rate; each case
 breaks the stream for a while, then lets good frames flow again.
 """
@@ -145,8 +146,7 @@ class Session:
         statics = {name: wire.static_reply(tid, MASK, IM, 2, 8.2 / N, RATE_HZ)
                    for tid, name in enumerate(NAMES, start=1)}
         self.rtc = wire.FakeRTC(self.ctx, f"ipc://{folder}/telemetry", f"ipc://{folder}/static", statics)
-        self.lines = wire.FakeDelayLines(self.ctx, f"ipc://{folder}/dl-command", f"ipc://{folder}/dl-status",
-                                         list(LINES))
+        self.lines = wire.FakeDelayLines(f"ipc://{folder}/dl-command", f"ipc://{folder}/dl-status", list(LINES))
         self.lines.start()
         self.display = wire.StatusListener(self.ctx, f"ipc://{folder}/status")
         self.frames = FrameSource(self.rtc)

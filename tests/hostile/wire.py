@@ -120,7 +120,7 @@ class FakeDelayLines:
     make them late): command SUB and status PUB bound, a status per line after every command
     and every 50 ms, echoing the last sequence; every command recorded (`commands`)."""
 
-    def __init__(self, ctx: zmq.Context, command_endpoint: str, status_endpoint: str, lines: list[int]) -> None:
+    def __init__(self, command_endpoint: str, status_endpoint: str, lines: list[int]) -> None:
         import multiprocessing
 
         self.command_endpoint, self.status_endpoint = command_endpoint, status_endpoint
