@@ -11,13 +11,14 @@ it times, with perf_counter_ns, medians and 99th percentiles:
 - the display fields of one status without the PSD (``display_fields``: decimated series,
   statistics, Kalman state, delay lines), and their JSON encoding (``json_safe`` + ``json.dumps``,
   as the publisher does);
-- the PSD (Welch over 4 s, binned), computed once every ``psd_every`` samples (4 s);
+- the PSD: one Hann periodogram per 0.5 s segment (scipy.signal.periodogram, at the first status
+  after the segment completes), and every ``psd_every`` samples (4 s) their mean over 4 s, binned;
 - for scale, in the same run: the base status the node published before (``status_message`` with
   the same counters, and its encoding).
 
 The budget is the amortised cost per AO frame, under 1 % of the frame's 2 ms (20 us):
-``add * FT/AO + (fields + encoding) * status/AO + psd * (1 / psd_every_s) / AO``. A single
-status that computes the PSD is the worst single call; it is printed too.
+``add * FT/AO + (fields + encoding) * status/AO + (segment / 0.5 s + psd / 4 s) / AO``. The worst
+single status (fields, a segment, the PSD and the encoding at once) is printed too.
 """
 
 from __future__ import annotations
@@ -75,11 +76,16 @@ def main() -> None:
     fields_med, fields_p99 = per_call(lambda i: fields(), args.statuses, warm=20)
     sample = fields()
     encode_med, encode_p99 = per_call(lambda i: json.dumps(json_safe(sample)), args.statuses, warm=20)
-    psd_times = []
-    for _ in range(max(20, args.statuses // 10)):
+    seg_times, psd_times = [], []
+    for k in range(max(40, args.statuses // 5)):
+        series._segments_done -= 1  # the last segment again: one periodogram
+        t0 = time.perf_counter_ns()
+        series._take_segments()
+        seg_times.append(time.perf_counter_ns() - t0)
         t0 = time.perf_counter_ns()
         series._spectrum()
         psd_times.append(time.perf_counter_ns() - t0)
+    seg_med, seg_p99 = float(np.median(seg_times)) / 1e3, float(np.percentile(seg_times, 99)) / 1e3
     psd_med, psd_p99 = float(np.median(psd_times)) / 1e3, float(np.percentile(psd_times, 99)) / 1e3
 
     # The base status, for scale (what the node published without the display fields).
@@ -98,7 +104,7 @@ def main() -> None:
 
     frame_us = 1e6 / AO_HZ
     per_frame = (add_med * FT_HZ / AO_HZ + (fields_med + encode_med) * STATUS_HZ / AO_HZ
-                 + psd_med * (FT_HZ / series.psd_every) / AO_HZ)
+                 + seg_med * (FT_HZ / series._segment) / AO_HZ + psd_med * (FT_HZ / series.psd_every) / AO_HZ)
     size = len(json.dumps(json_safe(sample)))
     series._psd_at = series.count - series.psd_every  # due: the next fields() computes and carries it
     with_psd = fields()
@@ -109,7 +115,9 @@ def main() -> None:
     rows = [("series.add (per FT measurement)", add_med, add_p99, FT_HZ),
             ("display fields, no PSD (per status)", fields_med, fields_p99, STATUS_HZ),
             ("their JSON encoding (per status)", encode_med, encode_p99, STATUS_HZ),
-            (f"PSD (every {series.psd_every / FT_HZ:g} s)", psd_med, psd_p99, FT_HZ / series.psd_every),
+            (f"PSD segment periodogram (every {series._segment / FT_HZ:g} s)", seg_med, seg_p99,
+             FT_HZ / series._segment),
+            (f"PSD mean and bins (every {series.psd_every / FT_HZ:g} s)", psd_med, psd_p99, FT_HZ / series.psd_every),
             ("for scale: base status_message", base_med, float("nan"), STATUS_HZ),
             ("for scale: its JSON encoding", base_enc_med, float("nan"), STATUS_HZ)]
     for name, med, p99, rate in rows:
@@ -118,8 +126,9 @@ def main() -> None:
           " bytes")
     print(f"amortised per AO frame: {per_frame:.2f} us = {per_frame / frame_us:.3%} of a frame "
           f"(budget {BUDGET:.0%}: {'met' if per_frame < BUDGET * frame_us else 'NOT met'})")
-    print(f"worst single status (fields + PSD + encoding): {fields_p99 + psd_p99 + encode_p99:.0f} us "
-          f"= {(fields_p99 + psd_p99 + encode_p99) / frame_us:.2f} frames")
+    worst = fields_p99 + seg_p99 + psd_p99 + encode_p99
+    print(f"worst single status (p99s of fields + segment + PSD + encoding): {worst:.0f} us = {worst / frame_us:.2f} frames")
+    print(f"median single status with a segment and the PSD: {fields_med + seg_med + psd_med + encode_med:.0f} us")
 
 
 if __name__ == "__main__":

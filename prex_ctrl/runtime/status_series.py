@@ -11,7 +11,9 @@ keeps the last few seconds of it in a ring and gives the status, at a bounded si
   lost or extra message loses nothing;
 - ``stats``: mean, rms and the fraction within lambda/4 of the last second at full rate;
 - ``psd``: the one-sided Welch PSD of the last :data:`PSD_WINDOW_S` s, recomputed every
-  ``psd_every_s`` of FT samples, averaged into :data:`PSD_BINS` logarithmic bins, carried by the
+  ``psd_every_s`` of FT samples from one Hann periodogram per :data:`PSD_SEGMENT_S` segment (each
+  taken at the first status after its segment completes: the cost is spread), averaged into
+  :data:`PSD_BINS` logarithmic bins, carried by the
   messages of the ``psd_repeat`` samples that follow each computation.
 
 Everything is a function of the stream of measurements (indices, not wall time), so the fields
@@ -24,12 +26,13 @@ controller's time, the Kalman state per telescope, the delay lines' positions ag
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.signal import welch
+from scipy.signal import periodogram
 
 __all__ = ["MAX_SERIES_POINTS", "PSD_BINS", "PSD_WINDOW_S", "SERIES_RATE_HZ", "ResidualOpdSeries",
            "display_fields", "round_sig"]
@@ -42,7 +45,7 @@ MAX_SERIES_POINTS = 64
 STATS_WINDOW_S = 1.0
 #: Window of the PSD, s.
 PSD_WINDOW_S = 4.0
-#: Welch segment length, s (frequency resolution 1 / segment).
+#: Periodogram segment length, s (frequency resolution 1 / segment).
 PSD_SEGMENT_S = 0.5
 #: Logarithmic frequency bins of the PSD sent.
 PSD_BINS = 40
@@ -90,7 +93,8 @@ class ResidualOpdSeries:
     -----
     Cost per measurement: one row written into a ring of ``PSD_WINDOW_S * rate_hz`` rows.
     Cost per status: block means over at most ``MAX_SERIES_POINTS * decimation`` rows, the
-    statistics over one second; every ``psd_every_s`` a Welch PSD (scipy.signal.welch) of the
+    statistics over one second; per completed 0.5 s segment one periodogram (scipy.signal.periodogram,
+    Hann), every ``psd_every_s`` their mean (Welch without overlap) over the
     window. ``benchmarks/bench_monitor_status.py`` measures them.
     """
 
@@ -114,6 +118,10 @@ class ResidualOpdSeries:
         self.psd_repeat = max(1, int(round(1.5 * period_s * self.rate_hz)))  # carried by >= 1 message
         self._ring = np.full((self.capacity, len(self.baselines)), np.nan)
         self._count = 0
+        self._segment = min(self.capacity, max(8, int(round(PSD_SEGMENT_S * self.rate_hz))))
+        self._segments = max(1, int(round(PSD_WINDOW_S * self.rate_hz)) // self._segment)
+        self._periodograms: deque[np.ndarray] = deque(maxlen=self._segments)
+        self._segments_done = 0
         self._psd: dict | None = None
         self._psd_at = 0
 
@@ -126,6 +134,8 @@ class ResidualOpdSeries:
         """Forget every sample (a new run: the indices begin again)."""
         self._ring.fill(np.nan)
         self._count = 0
+        self._periodograms.clear()
+        self._segments_done = 0
         self._psd = None
         self._psd_at = 0
 
@@ -159,23 +169,40 @@ class ResidualOpdSeries:
             mean, rms, within, _ = _moments(self._last(k), axis=0, quarter_m=0.25 * self.wavelength_m)
             out["stats"] = {"window_s": k / self.rate_hz, "mean_m": round_sig(mean), "rms_m": round_sig(rms),
                             "within_quarter_wave": round_sig(within)}
-        if n - self._psd_at >= self.psd_every or (self._psd is None and n >= self.psd_every):
+        self._take_segments()
+        if self._periodograms and (n - self._psd_at >= self.psd_every
+                                   or (self._psd is None and n >= self.psd_every)):
             self._psd = self._spectrum()
             self._psd_at = n
         if self._psd is not None and n - self._psd_at < self.psd_repeat:
             out["psd"] = self._psd
         return out
 
+    def _take_segments(self) -> None:
+        """The periodogram of each segment completed since the last call (one per 0.5 s of samples).
+
+        Spread over the statuses, the PSD's cost is one short periodogram at a time, never the
+        whole window in one status (which would delay that frame by milliseconds).
+        """
+        completed = self._count // self._segment
+        first = max(self._segments_done, completed - self._segments,
+                    -((self.capacity - self._count) // self._segment))  # still in the ring
+        for j in range(first, completed):
+            x = self._last(self._count - j * self._segment)[: self._segment].copy()
+            bad = ~np.isfinite(x)
+            if bad.any():  # a missing measurement: the segment's mean (removed by the detrend)
+                mean, _, _, _ = _moments(x, axis=0, quarter_m=0.0)
+                x[bad] = np.broadcast_to(np.nan_to_num(mean), x.shape)[bad]
+            f, p = periodogram(x, fs=self.rate_hz, window="hann", detrend="constant", axis=0)
+            self._freq = f
+            self._periodograms.append(p)
+        self._segments_done = max(self._segments_done, completed)
+
     def _spectrum(self) -> dict:
-        """Welch PSD of the window, one-sided, m^2/Hz, averaged into logarithmic bins."""
-        n = min(self._count, self.capacity)
-        x = self._last(n).copy()
-        bad = ~np.isfinite(x)
-        if bad.any():  # a missing measurement: the baseline's mean (removed by the detrend)
-            mean, _, _, _ = _moments(x, axis=0, quarter_m=0.0)
-            x[bad] = np.broadcast_to(np.nan_to_num(mean), x.shape)[bad]
-        segment = min(n, max(8, int(round(PSD_SEGMENT_S * self.rate_hz))))
-        f, p = welch(x, fs=self.rate_hz, nperseg=segment, axis=0, detrend="constant")
+        """Welch PSD (Hann segments, not overlapping) of the last segments, one-sided, m^2/Hz,
+        averaged into logarithmic bins."""
+        p = np.mean(self._periodograms, axis=0)
+        f = self._freq
         df = float(f[1] - f[0])
         f, p = f[1:], p[1:]  # the detrended mean's bin carries nothing
         edges = np.geomspace(f[0] * 0.999, f[-1] * 1.001, PSD_BINS + 1)
@@ -185,8 +212,8 @@ class ResidualOpdSeries:
         binned = np.zeros((len(used), p.shape[1]))
         np.add.at(binned, inverse, p)
         binned /= counts[:, None]  # (bins, baselines)
-        return {"index": int(self._count), "window_s": n / self.rate_hz, "resolution_hz": df,
-                "freq_hz": round_sig(centre), "psd_m2_hz": round_sig(binned.T),
+        return {"index": int(self._count), "window_s": len(self._periodograms) * self._segment / self.rate_hz,
+                "resolution_hz": df, "freq_hz": round_sig(centre), "psd_m2_hz": round_sig(binned.T),
                 "variance_m2": round_sig(p.sum(axis=0) * df)}
 
 
