@@ -72,9 +72,12 @@ def main() -> None:
     # The PSD only when due: keep the series from recomputing it in the per-status timing.
     series._psd_at = series.count
     add_med, add_p99 = per_call(lambda i: series.add(ft[8000 + i % 10000]), 20000)
-    series._psd_at = series.count + 10**9  # never due while the status fields are timed
+    # Neither due nor carried while the status fields are timed (no sample is added meanwhile).
+    series._take_segments()
+    series._psd_at, repeat, series.psd_repeat = series.count, series.psd_repeat, 0
     fields_med, fields_p99 = per_call(lambda i: fields(), args.statuses, warm=20)
     sample = fields()
+    series.psd_repeat = repeat
     encode_med, encode_p99 = per_call(lambda i: json.dumps(json_safe(sample)), args.statuses, warm=20)
     seg_times, psd_times = [], []
     for k in range(max(40, args.statuses // 5)):
