@@ -40,6 +40,10 @@ from hil_sim.worker_env import single_threaded_blas_workers
 
 #: How often the caller looks at the workers' progress, s.
 _POLL_S = 0.5
+#: Below this many AO frames (all telescopes) a stream is computed in the calling process by
+#: default: starting worker processes (imports, screens, calibration: seconds on a loaded
+#: machine) costs more than they save (2 UTs x 6 s: 6 000 frames).
+MIN_FRAMES_FOR_WORKERS = 20_000
 
 
 @dataclass(frozen=True)
@@ -166,8 +170,8 @@ def ensure_stream(config: PlantConfig, seed: int | None = None, *, root: str | o
     root : path, optional
         Store root (default :func:`hil_sim.stream.store.default_root`).
     jobs : int, optional
-        Local worker processes (default: the CPU count, at most one per telescope); 1 computes
-        in this process.
+        Local worker processes (default: the CPU count, at most one per telescope, or none
+        below :data:`MIN_FRAMES_FOR_WORKERS` frames); 1 computes in this process.
     scheduler : str, optional
         Address of a Dask distributed scheduler to compute on instead (its workers must see ``root``).
     scheduler_timeout_s : float
@@ -196,7 +200,11 @@ def ensure_stream(config: PlantConfig, seed: int | None = None, *, root: str | o
         if scheduler is not None:
             _run_dask(args, scheduler, scheduler_timeout_s, store, layout, config, seed, progress, t0)
         else:
-            workers = min(n_tel, os.cpu_count() or 1) if jobs is None else max(1, min(int(jobs), n_tel))
+            if jobs is None:
+                small = layout.n_frames * n_tel < MIN_FRAMES_FOR_WORKERS
+                workers = 1 if small else min(n_tel, os.cpu_count() or 1)
+            else:
+                workers = max(1, min(int(jobs), n_tel))
             _run_local(args, workers, store, layout, config, seed, progress, t0)
         return StreamStore.open(store.commit(time.perf_counter() - t0))
     except BaseException:

@@ -61,7 +61,8 @@ def test_progress_names_the_kernels_the_stream_and_each_mode_with_an_eta(runs):
     err = first.stderr
     assert err.startswith("prex hil: 1 setting(s) x 3 modes")
     assert "numba kernels: ready" in err
-    assert "open-loop stream: starting 2 worker(s)" in err and "AO frames, ETA" in err
+    # 2 UTs x 6 s is below the size worth worker processes: computed here, one telescope at a time.
+    assert "open-loop stream: 3000/6000 AO frames, ETA" in err
     for mode in ("open", "woofer", "prex+woofer"):
         assert f"{mode} " in err
     assert "Traceback" not in err
