@@ -295,10 +295,9 @@ class LinksConfig:
         the wake-up of the frame path (~0.1-0.2 ms a frame on a VM) at the cost of a whole
         core; only with a core to spare (an isolated CPU), never on a shared machine.
     start_timeout_s : float
-        HIL runs (`prex hil` over the links): the longest the plant process waits for the
-        controller to subscribe and reach every delay line, and the controller for the plant,
-        s. On a fresh install numba compiles the controller's kernels before its first
-        command (tens of seconds on a loaded machine), so this is generous.
+        A plant node started on its own: the longest it waits for its controller to subscribe
+        and reach every delay line, s. ``prex hil`` over the links starts by handshake instead
+        (plant and controller wait for each other as long as the other's process lives).
     rtc_pixel_scale_arcsec : float or None
         WFS detector pixel scale of the RTC's slopes, arcsec per pixel: the RTC client
         converts slopes in pixels to m/m with it (the static data carries no pixel scale);
