@@ -15,14 +15,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from prex_ctrl.config import Config, ConfigError, bounded, build, load_schema, non_negative, positive
+from prex_ctrl.config import (Config, ConfigError, FringeTrackerConfig, bounded, build, load_schema,
+                              non_negative, positive)
 
 __all__ = ["SimulationConfig", "LayerConfig", "AtmosphereConfig", "WavefrontSensorConfig",
            "DeformableMirrorConfig", "VibrationLineConfig", "VibrationsConfig", "DelayLineConfig",
-           "PlantConfig", "WFS_MODELS", "load_plant_config", "plant_config_from_mapping"]
+           "PlantFringeTrackerConfig", "PlantConfig", "WFS_MODELS", "FRINGE_TRACKER_MODELS",
+           "load_plant_config", "plant_config_from_mapping"]
 
 #: Shack-Hartmann slope models of the plant (``wfs.model``).
 WFS_MODELS = ("geometric", "diffractive")
+#: Fringe-tracker models of the plant (``fringe_tracker.model``).
+FRINGE_TRACKER_MODELS = ("ideal", "fringes")
 
 
 @dataclass(frozen=True)
@@ -228,10 +232,36 @@ class DelayLineConfig:
     readback_noise_m: float = non_negative(default=0.0)
 
 
+@dataclass(frozen=True)
+class PlantFringeTrackerConfig(FringeTrackerConfig):
+    """The controller's ``fringe_tracker`` section and the plant's choice of its model.
+
+    Attributes
+    ----------
+    model : {"ideal", "fringes"}
+        ``"ideal"``: the exposure-mean residual OPD plus white noise
+        (:class:`hil_sim.interferometer.fringe_tracker.FringeTracker`); ``"fringes"``: the
+        OPD measured from a simulated ABCD fringe signal in spectral channels, wrapped phase
+        unwrapped by the group delay, with fringe jumps and loss of lock
+        (:class:`hil_sim.interferometer.fringe_signal.FringeSignalTracker`).
+    """
+
+    model: str = "ideal"
+
+    def check(self, path: str) -> None:
+        if self.model not in FRINGE_TRACKER_MODELS:
+            raise ConfigError(
+                f"{path}.model: expected one of {', '.join(FRINGE_TRACKER_MODELS)}, got {self.model!r}")
+        if self.model == "fringes" and self.noise_rms_m is not None:
+            raise ConfigError(f"{path}.noise_rms_m: applies to the ideal model only; with model = "
+                              "'fringes' the noise follows from photons_per_exposure and visibility")
+
+
 @dataclass(frozen=True, kw_only=True)
 class PlantConfig(Config):
     """The whole configuration of a simulated run: the controller's sections and the plant's."""
 
+    fringe_tracker: PlantFringeTrackerConfig
     simulation: SimulationConfig
     atmosphere: AtmosphereConfig
     wfs: WavefrontSensorConfig

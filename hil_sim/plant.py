@@ -27,7 +27,8 @@ import numpy as np
 from hil_sim.atmosphere.frozen_flow import Atmosphere, TurbulentLayer
 from hil_sim.ao.deformable_mirror import Corrector
 from hil_sim.interferometer.delay_line import DelayLine
-from hil_sim.interferometer.fringe_tracker import FringeMeasurement, FringeTracker
+from hil_sim.interferometer.fringe_signal import fringe_tracker_from_config
+from hil_sim.interferometer.fringe_tracker import FringeMeasurement
 from hil_sim.interferometer.array import ArrayGeometry
 from hil_sim.ao.pupil import Pupil
 from hil_sim.ao.shack_hartmann import ARCSEC, centroid_noise_rms_rad
@@ -177,12 +178,8 @@ class HILPlant:
         ]
         ft = config.fringe_tracker
         # A single telescope has no baseline, hence no fringe tracker.
-        self.fringe_tracker = None if self.geometry.n_baselines == 0 else FringeTracker(
-            dt_s=self.dt_s, rate_hz=ft.rate_hz, n_baselines=self.geometry.n_baselines,
-            latency_s=ft.latency_s, wavelength_m=ft.wavelength_m,
-            photons_per_exposure=ft.photons_per_exposure, visibility=ft.visibility,
-            noise_rms_m=ft.noise_rms_m, rng=np.random.default_rng(ft_seq),
-        )
+        self.fringe_tracker = None if self.geometry.n_baselines == 0 else fringe_tracker_from_config(
+            ft, dt_s=self.dt_s, n_baselines=self.geometry.n_baselines, rng=np.random.default_rng(ft_seq))
         vib = config.vibrations
         self.vibrations = InstrumentVibrations(
             dt_s=self.dt_s,

@@ -251,13 +251,7 @@ class FringeTracker(ClockedModel):
     # ------------------------------------------------------------------ details
     def _close_exposure(self) -> None:
         n = self._n_ticks
-        opd = self._acc * self._inv_n
-        if self._noise:
-            opd += self._noise_block[self._noise_row]
-            self._noise_row += 1
-            if self._noise_row == _NOISE_BLOCK:
-                self._noise_block = self._draw_noise()
-                self._noise_row = 0
+        opd = self._measure_exposure()
         opd.flags.writeable = False
         end = self._tick
         dt = self._dt
@@ -268,6 +262,18 @@ class FringeTracker(ClockedModel):
         self._exposure += 1
         self._in_exposure = 0
         self._acc.fill(0.0)
+
+    def _measure_exposure(self) -> np.ndarray:
+        """The measured OPD of the exposure just ended, m, shape (n_baselines,): its mean
+        residual plus white noise (a fringe-signal model overrides this)."""
+        opd = self._acc * self._inv_n
+        if self._noise:
+            opd += self._noise_block[self._noise_row]
+            self._noise_row += 1
+            if self._noise_row == _NOISE_BLOCK:
+                self._noise_block = self._draw_noise()
+                self._noise_row = 0
+        return opd
 
     def _draw_noise(self) -> np.ndarray:
         """Noise of the next _NOISE_BLOCK exposures, m, shape (_NOISE_BLOCK, n_baselines)."""

@@ -1,0 +1,259 @@
+r"""Fringe tracker that measures fringes: ABCD in spectral channels, phase and group delay.
+
+It replaces the ideal tracker's "exposure-mean OPD plus Gaussian noise" by the signal a
+fringe-tracking beam combiner records (GRAVITY's FT: ABCD combination dispersed over a few
+spectral channels across K band, Lacour et al. 2019, A&A 624, A99), and by the estimators
+such a tracker runs on it.
+
+Signal, per baseline, per exposure of ``n`` clock ticks and per spectral channel ``c`` (wave
+number :math:`\sigma_c`, width :math:`\delta\sigma`):
+
+.. math:: \mu_c = \frac{1}{n}\sum_{k} e^{2\pi i \sigma_c r_k}\,
+                  \mathrm{sinc}(\delta\sigma\, r_k), \qquad
+          \gamma_c = V_0\, \rho\, \mu_c
+
+with ``r_k`` the residual OPD at tick ``k``, :math:`V_0` the instrumental visibility and
+:math:`\rho` the coherence factor of the AO-corrected beams (:meth:`observe_strehl`); the
+exposure average of the phasor gives the visibility loss from the piston's jitter within the
+exposure (:math:`|\mu| \approx e^{-\sigma_\phi^2/2}`) and the sinc the loss across one channel's
+band. The four ABCD outputs of the channel hold :math:`N/(4 n_{ch})` photons on average,
+
+.. math:: I_{c,j} = \frac{N}{4 n_{ch}}\,\bigl(1 + \mathrm{Re}(\gamma_c\, e^{-i j \pi/2})\bigr),
+          \quad j = 0..3\ (A, B, C, D),
+
+each drawn Poisson, plus Gaussian read noise of ``read_noise_electrons`` per output.
+
+Estimators (the convention of the tests):
+
+- coherent flux per channel :math:`Z_c = (A - C) + i (B - D)`, whose mean is
+  :math:`N \gamma_c / (2 n_{ch})`;
+- group delay from the phase slope across channels, the cross-spectrum averaged
+  exponentially over ``group_delay_exposures`` exposures,
+  :math:`W \leftarrow W + (\sum_c Z_{c+1} Z_c^* - W)/M`,
+  :math:`\hat g = \arg W / (2\pi\,\delta\sigma)`, unambiguous over :math:`\pm 1/(2\delta\sigma)`;
+- phase at the mean wave number :math:`\sigma_0`, the channels brought into phase with the
+  group delay, :math:`\Phi = \sum_c Z_c e^{-2\pi i (\sigma_c - \sigma_0)\hat g}`,
+  :math:`\varphi = \arg\Phi \in (-\pi, \pi]`; in the photon-noise limit and at small OPD its
+  error is :math:`\sigma_\varphi = \sqrt{2} / (V \sqrt{N})` rad (``N`` all photons of the
+  baseline, ``V = |\gamma|``);
+- unwrapping from the group delay: the fringe nearest to it,
+  :math:`\hat x = (\varphi + 2\pi k)/(2\pi\sigma_0)`,
+  :math:`k = \mathrm{round}(\sigma_0 \hat g - \varphi / 2\pi)`. When the group delay errs by
+  more than half a fringe, the tracker sits on a neighbouring fringe: a fringe jump of
+  :math:`\lambda_0 = 1/\sigma_0`. Their rate rises steeply as the S/N drops;
+- S/N of an exposure, :math:`s = |\Phi| / \sqrt{\sum_{c,j} I_{c,j} + 4 n_{ch} r^2}` (the
+  noise-free value is :math:`V\sqrt{N}/2`; pure noise gives ~0.9), averaged exponentially
+  like ``W``. Lock is lost when the averaged S/N falls below ``lock_loss_snr`` and regained
+  when it exceeds ``relock_snr``; unlocked, the tracker reports its group delay (a coarse,
+  group-delay-tracking measurement) instead of the phase.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from hil_sim.interferometer.fringe_tracker import FringeTracker
+
+__all__ = ["FringeSignalTracker", "K_BAND_M", "N_CHANNELS", "READ_NOISE_ELECTRONS",
+           "GROUP_DELAY_EXPOSURES", "LOCK_LOSS_SNR", "RELOCK_SNR", "fringe_tracker_from_config"]
+
+#: K band edges, m: the channels tile it evenly in wave number.
+K_BAND_M = (1.99e-6, 2.45e-6)
+#: Spectral channels across the band (GRAVITY's FT disperses K over 6 at low resolution).
+N_CHANNELS = 6
+#: Read noise per ABCD output per exposure, e- rms. Assumption: an avalanche-gain
+#: (SAPHIRA-type) detector read at ~1 e-.
+READ_NOISE_ELECTRONS = 1.0
+#: Exposures over which the group delay and the S/N are averaged (exponential, 1/e).
+#: Assumption: a group-delay integration of ~10 frames.
+GROUP_DELAY_EXPOSURES = 10.0
+#: Averaged phase S/N below which lock is lost; above pure noise (~0.9). Assumption.
+LOCK_LOSS_SNR = 1.5
+#: Averaged phase S/N above which lock is regained (hysteresis). Assumption.
+RELOCK_SNR = 3.0
+
+
+class FringeSignalTracker(FringeTracker):
+    r"""Fringe tracker forming its OPD from a simulated ABCD fringe signal (module docstring).
+
+    Same clock, exposure, latency and ``observe``/``step``/``poll`` contract as
+    :class:`FringeTracker`; ``opd_m`` of a measurement is the unwrapped phase (locked) or the
+    group delay (unlocked).
+
+    Parameters
+    ----------
+    dt_s, rate_hz, n_baselines, latency_s, wavelength_m, photons_per_exposure, visibility, rng
+        As :class:`FringeTracker`. ``wavelength_m`` is the mean wavelength
+        :math:`1/\sigma_0` of the channels; ``photons_per_exposure`` all detected photons
+        of a baseline (every channel and output); ``visibility`` :math:`V_0`.
+    n_channels : int, default :data:`N_CHANNELS`
+        Spectral channels, >= 2 (a group delay needs two).
+    band_m : (float, float), default :data:`K_BAND_M`
+        Wavelength span the channels tile, m; sets :math:`\delta\sigma`.
+    read_noise_electrons : float, default :data:`READ_NOISE_ELECTRONS`
+        Read noise per output per exposure, e- rms.
+    group_delay_exposures : float, default :data:`GROUP_DELAY_EXPOSURES`
+        Averaging length of the group delay and the S/N, exposures (>= 1).
+    lock_loss_snr, relock_snr : float
+        Lock thresholds on the averaged S/N (``relock_snr >= lock_loss_snr``).
+
+    Notes
+    -----
+    Not modelled: a flux per channel that follows the star's spectrum and the throughput
+    (the photons are split evenly), dispersion and polarisation, closure relations between
+    baselines, the search for fringes after a loss of lock (the group delay stays tracked),
+    background, and a coherence factor that varies within an AO frame.
+    """
+
+    def __init__(
+        self,
+        dt_s: float,
+        *,
+        n_channels: int = N_CHANNELS,
+        band_m: tuple[float, float] = K_BAND_M,
+        read_noise_electrons: float = READ_NOISE_ELECTRONS,
+        group_delay_exposures: float = GROUP_DELAY_EXPOSURES,
+        lock_loss_snr: float = LOCK_LOSS_SNR,
+        relock_snr: float = RELOCK_SNR,
+        **tracker: Any,
+    ) -> None:
+        if tracker.get("noise_rms_m") is not None:
+            raise ValueError("noise_rms_m applies to the ideal fringe tracker only; the fringe "
+                             "signal's noise follows from photons_per_exposure and visibility")
+        if isinstance(n_channels, bool) or int(n_channels) != n_channels or n_channels < 2:
+            raise ValueError(f"n_channels must be an integer >= 2, got {n_channels!r}")
+        lo, hi = (float(b) for b in band_m)
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 < lo < hi):
+            raise ValueError(f"band_m must be two wavelengths 0 < low < high, m, got {band_m!r}")
+        read_noise = float(read_noise_electrons)
+        if not (math.isfinite(read_noise) and read_noise >= 0.0):
+            raise ValueError(f"read_noise_electrons must be finite and >= 0, got {read_noise_electrons!r}")
+        m_gd = float(group_delay_exposures)
+        if not (math.isfinite(m_gd) and m_gd >= 1.0):
+            raise ValueError(f"group_delay_exposures must be >= 1, got {group_delay_exposures!r}")
+        if not (0.0 <= lock_loss_snr <= relock_snr):
+            raise ValueError(f"need 0 <= lock_loss_snr <= relock_snr, got {lock_loss_snr!r}, {relock_snr!r}")
+        self.n_channels = int(n_channels)
+        self.read_noise_electrons = read_noise
+        self.group_delay_exposures = m_gd
+        self.lock_loss_snr = float(lock_loss_snr)
+        self.relock_snr = float(relock_snr)
+        self._band_m = (lo, hi)
+        super().__init__(dt_s, noise_rms_m=0.0, **{k: v for k, v in tracker.items() if k != "noise_rms_m"})
+        sigma0 = 1.0 / self.wavelength_m
+        self.channel_width_per_m = (1.0 / lo - 1.0 / hi) / self.n_channels
+        offsets = np.arange(self.n_channels) - 0.5 * (self.n_channels - 1)
+        #: Wave numbers of the channels' centres, 1/m (centred on 1/wavelength_m).
+        self.wavenumbers_per_m = sigma0 + offsets * self.channel_width_per_m
+        self._two_pi_sigma = 2.0 * math.pi * self.wavenumbers_per_m
+        self._coherence = np.ones(self.n_baselines)
+
+    # ----------------------------------------------------------------- inputs
+    def observe_strehl(self, coherence: np.ndarray) -> None:
+        r"""Coherence factor :math:`\rho` of each baseline's two AO-corrected beams, in [0, 1].
+
+        For a baseline of telescopes with Strehl ratios :math:`S_i, S_j` at the tracking
+        wavelength, :math:`\rho = \sqrt{S_i S_j}` (the coherent part of each beam's field);
+        it holds until the next call (1 until then).
+        """
+        rho = np.asarray(coherence, dtype=float)
+        if rho.shape != (self.n_baselines,):
+            raise ValueError(f"coherence must have shape ({self.n_baselines},), got {rho.shape}")
+        if not np.all((rho >= 0.0) & (rho <= 1.0)):
+            raise ValueError("coherence must lie in [0, 1]")
+        self._coherence = rho.copy()
+
+    # ----------------------------------------------------------------- contract
+    def reset(self) -> None:
+        """As :meth:`FringeTracker.reset`, and the fringe signal's state: no group delay, locked."""
+        super().reset()
+        if not hasattr(self, "_band_m"):  # the base's constructor resets before ours has run
+            return
+        nb, nc = self.n_baselines, self.n_channels
+        self._phasors = np.zeros((nb, nc), dtype=complex)
+        self._cross = np.zeros(nb, dtype=complex)
+        self._snr_mean = np.full(nb, np.nan)
+        self.locked = np.ones(nb, dtype=bool)
+        self.group_delay_m = np.zeros(nb)
+        self.phase_rad = np.zeros(nb)
+        self.snr = np.zeros(nb)
+        self.fringe_jumps = np.zeros(nb, dtype=int)
+        self.lock_losses = np.zeros(nb, dtype=int)
+        self._last_unwrapped = np.zeros(nb)
+        self._seen = False
+
+    def step(self) -> None:
+        """Advance one tick: add the observed residual's phasors, then as the ideal tracker."""
+        r = self._sample[:, None]
+        self._phasors += np.exp(1j * r * self._two_pi_sigma) * np.sinc(self.channel_width_per_m * r)
+        super().step()
+
+    # ----------------------------------------------------------------- details
+    def _measure_exposure(self) -> np.ndarray:
+        gamma = (self.visibility * self._coherence)[:, None] * (self._phasors * self._inv_n)
+        self._phasors.fill(0.0)
+        mean = self.photons_per_exposure / (4 * self.n_channels)
+        shifts = np.exp(-0.5j * math.pi * np.arange(4))
+        expected = mean * (1.0 + (gamma[..., None] * shifts).real)  # (nb, nc, 4): A, B, C, D
+        counts = self._rng.poisson(np.maximum(expected, 0.0)).astype(float)
+        if self.read_noise_electrons:
+            counts += self.read_noise_electrons * self._rng.standard_normal(counts.shape)
+        return self.estimate(counts)
+
+    def estimate(self, counts: np.ndarray) -> np.ndarray:
+        """Advance the estimators by one exposure's ABCD counts; the reported OPD, m.
+
+        Parameters
+        ----------
+        counts : ndarray, shape (n_baselines, n_channels, 4)
+            Detected e- of the A, B, C, D outputs of every channel.
+        """
+        z = (counts[..., 0] - counts[..., 2]) + 1j * (counts[..., 1] - counts[..., 3])
+        cross = np.sum(z[:, 1:] * np.conj(z[:, :-1]), axis=1)
+        gain = 1.0 if not self._seen else 1.0 / self.group_delay_exposures
+        self._cross += gain * (cross - self._cross)
+        gd = np.angle(self._cross) / (2.0 * math.pi * self.channel_width_per_m)
+        offsets = self.wavenumbers_per_m - 1.0 / self.wavelength_m
+        phasor = np.sum(z * np.exp(-2j * math.pi * offsets[None, :] * gd[:, None]), axis=1)
+        phase = np.angle(phasor)
+        noise = np.sqrt(np.maximum(np.sum(counts, axis=(1, 2)), 0.0)
+                        + 4 * self.n_channels * self.read_noise_electrons ** 2)
+        snr = np.abs(phasor) / np.maximum(noise, 1e-300)
+        self._snr_mean = np.where(np.isnan(self._snr_mean), snr,
+                                  self._snr_mean + (snr - self._snr_mean) / self.group_delay_exposures)
+        was_locked = self.locked
+        locked = np.where(was_locked, self._snr_mean >= self.lock_loss_snr,
+                          self._snr_mean > self.relock_snr)
+        self.lock_losses += was_locked & ~locked
+        sigma0 = 1.0 / self.wavelength_m
+        fringe = np.round(sigma0 * gd - phase / (2.0 * math.pi)).astype(int)
+        unwrapped = (phase + 2.0 * math.pi * fringe) / (2.0 * math.pi * sigma0)
+        if self._seen:
+            # A step of over half a fringe between exposures: the residual moves far less.
+            jumped = np.abs(unwrapped - self._last_unwrapped) > 0.5 * self.wavelength_m
+            self.fringe_jumps += locked & was_locked & jumped
+        self._last_unwrapped = unwrapped
+        self._seen = True
+        self.locked = locked
+        self.group_delay_m = gd
+        self.phase_rad = phase
+        self.snr = snr
+        return np.where(locked, unwrapped, gd)
+
+
+def fringe_tracker_from_config(ft: Any, *, dt_s: float, n_baselines: int,
+                               rng: np.random.Generator | int | None) -> FringeTracker:
+    """The plant's fringe tracker of ``ft.model`` (``"ideal"`` or ``"fringes"``) from the
+    ``fringe_tracker`` section."""
+    common = dict(rate_hz=ft.rate_hz, n_baselines=n_baselines, latency_s=ft.latency_s,
+                  wavelength_m=ft.wavelength_m, photons_per_exposure=ft.photons_per_exposure,
+                  visibility=ft.visibility, rng=rng)
+    model = getattr(ft, "model", "ideal")
+    if model == "fringes":
+        return FringeSignalTracker(dt_s, **common)
+    if model == "ideal":
+        return FringeTracker(dt_s, noise_rms_m=ft.noise_rms_m, **common)
+    raise ValueError(f"fringe_tracker.model: expected 'ideal' or 'fringes', got {model!r}")
