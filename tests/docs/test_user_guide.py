@@ -51,6 +51,7 @@ EXAMPLE_TIMEOUT_S = 120
 #: Keys whose value is one of a fixed set of strings, and where the code keeps that set.
 CHOICES = {
     "wfs.model": plant_config_module.WFS_MODELS,
+    "fringe_tracker.model": plant_config_module.FRINGE_TRACKER_MODELS,
     "dm.layout": ("fried", "rings"),  # checked in DeformableMirrorConfig.check
     "controller.mode": config_module.CONTROLLER_MODES,
     "controller.wind_fit_runner": FIT_RUNNERS,
