@@ -27,7 +27,8 @@ import numpy as np
 from hil_sim.atmosphere.frozen_flow import Atmosphere, TurbulentLayer
 from hil_sim.ao.deformable_mirror import Corrector
 from hil_sim.interferometer.delay_line import DelayLine
-from hil_sim.interferometer.fringe_signal import fringe_tracker_from_config
+from hil_sim.interferometer.fringe_signal import (FringeSignalTracker, baseline_coherence, coherent_energy,
+                                                  fringe_tracker_from_config)
 from hil_sim.interferometer.fringe_tracker import FringeMeasurement
 from hil_sim.interferometer.array import ArrayGeometry
 from hil_sim.ao.pupil import Pupil
@@ -300,6 +301,12 @@ class HILPlant:
             self.fringe_tracker.step()
             measurements = self.fringe_tracker.poll()
         frames: list[AOFrame] = []
+        if phase == 0 and isinstance(self.fringe_tracker, FringeSignalTracker):
+            # This frame's AO residual (the correction applied during it) sets the fringe contrast.
+            strehl = [coherent_energy(w - tel.corrector.opd_m(tel.loop.applied), tel.wfs.piston_weights,
+                                      self.fringe_tracker.wavelength_m) for tel, w in zip(self.telescopes, wavefronts)]
+            self.fringe_tracker.observe_strehl(baseline_coherence(
+                np.array(strehl), [b.first for b in self.geometry.baselines], [b.second for b in self.geometry.baselines]))
         if phase == 0:
             frames = [
                 tel.ao_frame(w, t, p) for tel, w, p in zip(self.telescopes, wavefronts, piston)

@@ -57,7 +57,7 @@ import numpy as np
 
 from hil_sim.interferometer.fringe_tracker import FringeTracker
 
-__all__ = ["FringeSignalTracker", "K_BAND_M", "N_CHANNELS", "READ_NOISE_ELECTRONS",
+__all__ = ["FringeSignalTracker", "coherent_energy", "baseline_coherence", "K_BAND_M", "N_CHANNELS", "READ_NOISE_ELECTRONS",
            "GROUP_DELAY_EXPOSURES", "LOCK_LOSS_SNR", "RELOCK_SNR", "fringe_tracker_from_config"]
 
 #: K band edges, m: the channels tile it evenly in wave number.
@@ -166,6 +166,11 @@ class FringeSignalTracker(FringeTracker):
             raise ValueError("coherence must lie in [0, 1]")
         self._coherence = rho.copy()
 
+    @property
+    def coherence(self) -> np.ndarray:
+        """Coherence factor of each baseline in use (:meth:`observe_strehl`), copy."""
+        return self._coherence.copy()
+
     # ----------------------------------------------------------------- contract
     def reset(self) -> None:
         """As :meth:`FringeTracker.reset`, and the fringe signal's state: no group delay, locked."""
@@ -242,6 +247,46 @@ class FringeSignalTracker(FringeTracker):
         self.phase_rad = phase
         self.snr = snr
         return np.where(locked, unwrapped, gd)
+
+
+def coherent_energy(residual_opd_m: np.ndarray, weights: np.ndarray, wavelength_m: float) -> float:
+    r"""Coherent fraction of a beam's energy (the extended Marechal Strehl), in (0, 1].
+
+    .. math:: S = \exp\bigl(-(2\pi/\lambda)^2\, \sigma^2\bigr), \qquad
+              \sigma^2 = \sum_p w_p (r_p - \bar r)^2,\ \bar r = \sum_p w_p r_p
+
+    Parameters
+    ----------
+    residual_opd_m : ndarray
+        Residual wavefront after the AO correction, m, on any grid.
+    weights : ndarray
+        Pupil-area weight of each grid point (summing to 1).
+    wavelength_m : float
+        Wavelength, m.
+    """
+    r = np.asarray(residual_opd_m, dtype=float).ravel()
+    w = np.asarray(weights, dtype=float).ravel()
+    mean = w @ r
+    variance = w @ (r - mean) ** 2
+    return float(np.exp(-(2.0 * math.pi / wavelength_m) ** 2 * variance))
+
+
+def baseline_coherence(strehl: np.ndarray, first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    r"""Coherence factor of each baseline, :math:`\rho_b = \sqrt{S_i S_j}`.
+
+    A multi-mode combiner keeps the flux and loses visibility by :math:`\rho`; a single-mode
+    (fibre-fed) one keeps the visibility and loses flux by ``S``: for equal Strehl ratios the
+    coherent flux and the photon-noise S/N of the two are the same.
+
+    Parameters
+    ----------
+    strehl : ndarray, shape (n_telescopes,)
+        Strehl ratio of each telescope's beam at the tracking wavelength.
+    first, second : ndarray of int, shape (n_baselines,)
+        Telescope indices of each baseline.
+    """
+    s = np.asarray(strehl, dtype=float)
+    return np.sqrt(s[np.asarray(first)] * s[np.asarray(second)])
 
 
 def fringe_tracker_from_config(ft: Any, *, dt_s: float, n_baselines: int,

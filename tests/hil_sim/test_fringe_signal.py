@@ -222,3 +222,38 @@ def test_config_selects_the_model():
         load_plant_config(overrides={"fringe_tracker.model": "abcd"})
     with pytest.raises(ConfigError, match="fringe_tracker.noise_rms_m"):
         load_plant_config(overrides={"fringe_tracker.model": "fringes", "fringe_tracker.noise_rms_m": 1e-8})
+
+
+def test_coherent_energy_is_the_extended_marechal_strehl():
+    from hil_sim.interferometer.fringe_signal import baseline_coherence, coherent_energy
+
+    rng = np.random.default_rng(0)
+    w = rng.uniform(size=500)
+    w /= w.sum()
+    r = 3e-6 + 150e-9 * rng.standard_normal(500)  # the piston does not count
+    var = float(w @ (r - w @ r) ** 2)
+    assert coherent_energy(r, w, LAMBDA0) == pytest.approx(math.exp(-var * (2 * math.pi / LAMBDA0) ** 2))
+    np.testing.assert_allclose(baseline_coherence(np.array([0.25, 1.0, 0.64]), [0, 0, 1], [1, 2, 2]),
+                               [0.5, 0.4, 0.8])
+
+
+def test_plant_feeds_the_ao_strehl_and_the_tracker_follows_the_residual():
+    from hil_sim.plant import HILPlant
+
+    config = load_plant_config(overrides={"fringe_tracker.model": "fringes", "simulation.duration_s": 0.3})
+    plant = HILPlant(config)
+    ft = plant.fringe_tracker
+    assert isinstance(ft, FringeSignalTracker)
+    measured, truth = [], []
+    residual = []
+    for _ in range(300):
+        step = plant.step()
+        residual.append(step.residual_opd_m)
+        for m in step.fringe_measurements:
+            measured.append(m.opd_m)
+            truth.append(np.mean(residual[-ft.ticks_per_exposure - ft.latency_ticks:][:ft.ticks_per_exposure], axis=0))
+    rho = ft.coherence
+    assert np.all((rho > 0.05) & (rho < 0.95)), rho  # the AO's residual at 2.2 um lowers the contrast
+    assert ft.locked.all()
+    err = np.abs(np.array(measured[100:]) - np.array(truth[100:]))
+    assert np.median(err) < 30e-9
