@@ -32,6 +32,7 @@ from numpy.typing import ArrayLike, NDArray
 from prex_ctrl.validation import positive_finite
 from prex_ctrl.control.limits import CommandLimiter
 from prex_ctrl.control.modes import CONTROLLER_MODES, ControllerMode, MODE_OPEN, MODE_PREX_WOOFER, MODE_WOOFER
+from prex_ctrl.control.prex_calibration import PrexGainCalibration
 from prex_ctrl.control.tweeter import Tweeter
 from prex_ctrl.control.gate import TweeterGate
 from prex_ctrl.estimation.wind_fit import WindEstimate
@@ -82,6 +83,10 @@ class TwoStageController:
         Further keyword arguments of :class:`~prex_ctrl.control.gate.TweeterGate`
         (``ramp``, ``reconverge_updates``, ``max_consecutive_rejected``,
         ``max_wind_sigma_m_s``).
+    gain_calibration : dict or None
+        Keyword arguments of :class:`~prex_ctrl.control.prex_calibration.PrexGainCalibration`
+        (``window_s``, ``prex_lag_frames``, ``setpoint_lag_frames``, ...) to calibrate P-REx's
+        gain online against the FT; None (default) applies P-REx as it comes.
 
     Attributes
     ----------
@@ -90,6 +95,7 @@ class TwoStageController:
     tweeter : Tweeter
     gate : TweeterGate
     limiter : CommandLimiter
+    calibration : PrexGainCalibration or None
         The parts, for inspection (drive the controller through its own methods).
     """
 
@@ -113,6 +119,7 @@ class TwoStageController:
         mode: ControllerMode = MODE_PREX_WOOFER,
         gate_options: dict | None = None,
         woofer_gain_alone: float | None = None,
+        gain_calibration: dict | None = None,
     ) -> None:
         self.mapping = BaselineToDelayLines(n_telescopes, reference)
         # With the tweeter in, the woofer only mops up P-REx's slow errors and can run a
@@ -129,6 +136,8 @@ class TwoStageController:
                                        leak=woofer_leak, integral_time_s=woofer_integral_time_s)
         self.gate = TweeterGate(fade_time_s, self.tweeter.dt, stale_after_s, **(gate_options or {}))
         self.limiter = CommandLimiter(n, stroke_m, slew_m_s, self.tweeter.dt, centre_m)
+        self.calibration = (None if gain_calibration is None else
+                            PrexGainCalibration(self.mapping.incidence, ao_rate_hz, **gain_calibration))
         if mode not in CONTROLLER_MODES:
             raise ValueError(f"mode must be one of {CONTROLLER_MODES}, got {mode!r}")
         self._mode: str = mode
@@ -218,6 +227,8 @@ class TwoStageController:
         self.woofer.set_output(np.zeros(self.mapping.n_baselines))
         self.tweeter.reset()
         self.gate.reset()
+        if self.calibration is not None:
+            self.calibration.restart()  # the data are void; the learnt gains are kept
         self._tweeter_d[:] = 0.0
         self._frames = 0
         self._ft = 0
@@ -255,6 +266,8 @@ class TwoStageController:
         self._tweeter_d[:] = 0.0
         self.tweeter.reset()
         self.gate.reset()
+        if self.calibration is not None:
+            self.calibration.restart()
         self._mode = mode
 
     def restart_tweeter(self) -> None:
@@ -271,6 +284,8 @@ class TwoStageController:
         self._tweeter_d[:] = 0.0
         self.tweeter.reset()
         self.gate.reset()
+        if self.calibration is not None:
+            self.calibration.restart()
 
     def _hand_tweeter_to_woofer(self) -> None:
         # The tweeter's command is in the mapping's gauge, so M B d_t = d_t exactly.
@@ -300,6 +315,8 @@ class TwoStageController:
         if self._mode == MODE_OPEN:
             self._ft_ignored += 1
             return self._woofer_d.copy()
+        if self.calibration is not None and self._mode == MODE_PREX_WOOFER:
+            self.calibration.on_fringe_measurement(residual_opd)
         weight = self.gate.weight if self._mode == MODE_PREX_WOOFER else 0.0
         self.woofer.gain = self.woofer_gain_alone + weight * (self.woofer_gain_prex - self.woofer_gain_alone)
         u = self.woofer.step(residual_opd)
@@ -358,7 +375,8 @@ class TwoStageController:
                 if now_s is None:
                     raise ValueError("now_s (s) is required when the gate is driven by quality and wind_state")
                 w = self.gate.update_from_wind(quality, wind_state, now_s)
-            t = self.tweeter.step(prex_pistons, w)
+            pistons = prex_pistons if self.calibration is None else self.calibration.correct(prex_pistons)
+            t = self.tweeter.step(pistons, w)
             self._tweeter_d = t
             request = self._base + t
         applied = self.limiter.apply(request)
@@ -369,6 +387,8 @@ class TwoStageController:
             self.woofer.clamp(x @ self._b.T)
             self._rebase_woofer(self.woofer.output)
         self._applied = applied
+        if self.calibration is not None and self._mode == MODE_PREX_WOOFER:
+            self.calibration.on_ao_frame(prex_pistons, applied)
         return applied.copy()
 
     def __repr__(self) -> str:
