@@ -8,10 +8,13 @@ Per delay line (all in m)::
 
     every AO frame (P-REx pistons P, gate verdict):
         w      = gate.update(trusted)                # smooth weight in [0, 1]
+        P      = calibration.correct(P)              # optional: P-REx's gain, learnt from the FT
         d_t    = tweeter.step(P, w)                  # high-passed, gated P-REx
         d      = limiter.apply(d_0 + d_w + d_t)      # stroke and slew limits
         if the limiter cut:  woofer.clamp(B (d - d_0 - d_t))   # anti-windup
 
+The optional gain calibration (:mod:`prex_ctrl.control.prex_calibration`, ``gain_calibration``)
+is fed every FT measurement and every frame's raw pistons and setpoints, in ``"prex+woofer"`` only.
 ``d_0`` is the position the controller was started from (:meth:`TwoStageController.start`),
 ``B`` the baseline incidence matrix and ``M`` its least-squares inverse
 (:class:`prex_ctrl.control.woofer.BaselineToDelayLines`, reference telescope or minimum norm). The
