@@ -27,6 +27,7 @@ from hil_sim.atmosphere.frozen_flow import Atmosphere, TurbulentLayer
 from hil_sim.config import PlantConfig
 from hil_sim.interferometer.array import ArrayGeometry
 from hil_sim.interferometer.delay_line import DelayLine
+from hil_sim.interferometer.fringe_signal import FringeSignalTracker, fringe_tracker_from_config
 from hil_sim.interferometer.fringe_tracker import FringeTracker
 from hil_sim.interferometer.vibrations import InstrumentVibrations, VibrationLine
 
@@ -155,16 +156,15 @@ def delay_lines(config: PlantConfig, streams: SeedStreams) -> list[DelayLine]:
     ]
 
 
-def fringe_tracker(config: PlantConfig, geometry: ArrayGeometry, streams: SeedStreams) -> FringeTracker | None:
+def fringe_tracker(config: PlantConfig, geometry: ArrayGeometry,
+                   streams: SeedStreams) -> FringeTracker | FringeSignalTracker | None:
     """The fringe tracker on every baseline; None for a single telescope (no baseline)."""
     if geometry.n_baselines == 0:
         return None
-    ft = config.fringe_tracker
-    return FringeTracker(
-        dt_s=1.0 / config.simulation.clock_rate_hz, rate_hz=ft.rate_hz, n_baselines=geometry.n_baselines,
-        latency_s=ft.latency_s, wavelength_m=ft.wavelength_m, photons_per_exposure=ft.photons_per_exposure,
-        visibility=ft.visibility, noise_rms_m=ft.noise_rms_m, rng=np.random.default_rng(streams.fringe_tracker),
-    )
+    # The model of fringe_tracker.model: the measured OPD plus noise ("ideal"), or the fringes.
+    return fringe_tracker_from_config(config.fringe_tracker, dt_s=1.0 / config.simulation.clock_rate_hz,
+                                      n_baselines=geometry.n_baselines,
+                                      rng=np.random.default_rng(streams.fringe_tracker))
 
 
 def vibrations(config: PlantConfig, streams: SeedStreams) -> InstrumentVibrations:

@@ -67,6 +67,11 @@ class StreamPlant:
         self.geometry = models.array_geometry(config)
         self.pupil = models.make_pupil(config)
         self.delay_lines = models.delay_lines(config, streams)
+        if getattr(config.fringe_tracker, "model", "ideal") != "ideal":
+            # The fringe model's contrast needs each frame's AO Strehl, which the stream does not
+            # carry yet: a run on it would silently use full contrast.
+            raise ValueError(f"fringe_tracker.model = {config.fringe_tracker.model!r}: not on an open-loop "
+                             "stream yet (it carries no AO Strehl); run the whole plant (stream=None)")
         self.fringe_tracker = models.fringe_tracker(config, self.geometry, streams)
         # Plain views of the memory maps: indexing them costs less than the memmap subclass.
         self._piston = np.asarray(stream.array("piston_m"))
