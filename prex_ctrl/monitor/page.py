@@ -26,7 +26,6 @@ import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
-import numpy as np
 from bokeh.document import Document
 from bokeh.layouts import column, row
 from bokeh.core.validation import silence
