@@ -91,7 +91,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--start-s {args.start_s}: outside the {n_frames / record.frame_rate_hz:.3g} s recorded")
     last = n_frames if args.duration_s is None else first + int(round(args.duration_s * record.frame_rate_hz))
     # The verdict prex layers gives the same data: the wind fit judged with the layer profile.
-    _, estimate, _, _, _ = analyse_telemetry(record, on_grid=args.on_grid, frames=slice(first, last))
+    _, estimate, _, _, _ = analyse_telemetry(record, on_grid=args.on_grid, frames=slice(first, last),
+                                             keep_wind_layers=True)
     print(wind_json(estimate, args.file) if args.json else format_table(estimate, args.file))
     if args.write_aot:
         from prex_ctrl.reporting.aot_estimates import write_estimate_aot

@@ -177,20 +177,22 @@ def judge(estimate: WindEstimate, report: LayerReport, agreement: float = 0.2) -
     return Verdict(CLASS_SINGLE, QUALITY_OK)
 
 
-def apply_verdict(estimate: WindEstimate, report: LayerReport, verdict: Verdict) -> tuple[WindEstimate, LayerReport]:
+def apply_verdict(estimate: WindEstimate, report: LayerReport, verdict: Verdict,
+                  keep_wind_layers: bool = False) -> tuple[WindEstimate, LayerReport]:
     """The estimate and the report with the verdict's quality and classification (new objects).
 
-    The estimate's ``layers`` become the report's when it has any; without any and a single
-    verdict, the report lists the wind as its one layer.
+    The estimate's ``layers`` become the report's when it has any, unless ``keep_wind_layers``
+    (``prex wind`` keeps its own: the first is the wind it reports).
     """
-    layers = [dict(layer) for layer in report.layers] if report.layers else estimate.layers
+    layers = [dict(layer) for layer in report.layers] if report.layers and not keep_wind_layers \
+        else estimate.layers
     est = replace(estimate, quality=verdict.quality, layers=layers)
     rep = replace(report, classification=verdict.classification)
     return est, rep
 
 
 def analyse_telemetry(record, all_subapertures: bool = False, on_grid: bool = False, max_speed_m_s: float = 25.0,
-                      frames: slice | None = None):
+                      frames: slice | None = None, keep_wind_layers: bool = False):
     """Layers, the wind, the maps and the verdict of one telemetry record.
 
     Parameters
@@ -208,6 +210,8 @@ def analyse_telemetry(record, all_subapertures: bool = False, on_grid: bool = Fa
         Fastest wind the offsets and the binning are designed for, m/s.
     frames : slice, optional
         The frames analysed (default all).
+    keep_wind_layers : bool
+        Keep the wind fit's own ``layers`` in the estimate (default: the report's).
 
     Returns
     -------
@@ -232,12 +236,13 @@ def analyse_telemetry(record, all_subapertures: bool = False, on_grid: bool = Fa
         pol = pol[frames]
     return analyse_slopes(pol, record.subap_mask, record.frame_rate_hz, record.subap_pitch_m,
                           record.telescope_diameter_m or None, record.central_obstruction_m,
-                          all_subapertures=all_subapertures, on_grid=on_grid, max_speed_m_s=max_speed_m_s)
+                          all_subapertures=all_subapertures, on_grid=on_grid, max_speed_m_s=max_speed_m_s,
+                          keep_wind_layers=keep_wind_layers)
 
 
 def analyse_slopes(pol_slopes, subap_mask, frame_rate_hz: float, pitch_m: float, diameter_m: float | None,
                    obstruction_m: float | None, *, all_subapertures: bool = False, on_grid: bool = False,
-                   max_speed_m_s: float = 25.0):
+                   max_speed_m_s: float = 25.0, keep_wind_layers: bool = False):
     """:func:`analyse_telemetry` on POL slopes (T, 2, N, N), m/m, of a pupil of ``diameter_m`` (None: unknown)."""
     from prex_ctrl.estimation.covariance import covariance_maps
     from prex_ctrl.estimation.layers.detection import default_layer_lags, detect_layers
@@ -260,5 +265,5 @@ def analyse_slopes(pol_slopes, subap_mask, frame_rate_hz: float, pitch_m: float,
     geometry = wind_fit_inputs(full_mask, diameter_m, obstruction_m, on_grid=on_grid)
     estimate = estimate_wind(all_pol, full_mask, rate, pitch, **geometry)
     verdict = judge(estimate, report)
-    estimate, report = apply_verdict(estimate, report, verdict)
+    estimate, report = apply_verdict(estimate, report, verdict, keep_wind_layers)
     return report, estimate, maps, lags, verdict
