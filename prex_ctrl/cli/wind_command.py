@@ -90,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
     problems = telemetry_problems(record, window, pol)
     try:
         # The verdict prex layers gives the same data: the wind fit judged with the layer profile.
-        _, estimate, _, _, _ = analyse_telemetry(record, on_grid=args.on_grid, frames=window)
+        _, estimate, _, _, _ = analyse_telemetry(record, on_grid=args.on_grid, frames=window,
+                                                 keep_wind_layers=True)
     except ValueError as exc:  # too few frames for any offset: say why in the data's terms
         raise ValueError(f"{args.file}: {'; '.join(problems) or exc}") from None
     reason = verdict_reason(estimate.quality, problems)
