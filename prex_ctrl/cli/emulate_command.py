@@ -19,8 +19,11 @@ controller can be tried on one emulator and the real other device:
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
+
+from prex_ctrl.cli import options
 
 EMULATORS = ("rtc", "delay-lines")
 
@@ -42,32 +45,36 @@ def register(commands: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("emulator", choices=EMULATORS, help="which device to emulate")
     parser.add_argument("--config", required=True, help="preset name or TOML file with [links]")
-    parser.add_argument("--seconds", type=float, default=None,
+    parser.add_argument("--seconds", type=options.positive_float, default=None,
                         help="stop after this many seconds (default: rtc simulation.duration_s, "
                              "delay-lines until Ctrl-C)")
-    parser.add_argument("--seed", type=int, default=None, help="rtc: overrides simulation.seed")
+    parser.add_argument("--seed", type=options.int_at_least(0), default=None,
+                        help="rtc: overrides simulation.seed (>= 0)")
+    options.add_json(parser, "at the end, what the emulator served, as one JSON object")
+    options.add_quiet(parser)
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from hil_sim.config import load_plant_config
 
-    if args.seconds is not None and not args.seconds > 0:
-        raise ValueError(f"--seconds {args.seconds}: must be positive")
-    if args.seed is not None and args.seed < 0:
-        raise ValueError(f"--seed {args.seed}: must be >= 0 (as simulation.seed)")
     overrides = {}
     if args.emulator == "rtc" and args.seconds is not None:
         overrides["simulation.duration_s"] = args.seconds
     if args.seed is not None:
         overrides["simulation.seed"] = args.seed
     config = load_plant_config(args.config, overrides=overrides)
-    if args.emulator == "rtc":
-        return _emulate_rtc(config)
-    return _emulate_delay_lines(config, args.seconds)
+    def say(text: str) -> None:
+        if not args.quiet:
+            print(text, file=sys.stderr, flush=True)
+
+    served = _emulate_rtc(config, say) if args.emulator == "rtc" else _emulate_delay_lines(config, args.seconds, say)
+    if args.json:
+        print(json.dumps({"emulator": args.emulator, **served}, indent=2))
+    return 0
 
 
-def _emulate_rtc(config) -> int:
+def _emulate_rtc(config, say) -> dict:
     import numpy as np
     import zmq
 
@@ -99,10 +106,9 @@ def _emulate_rtc(config) -> int:
                 secure_client(status_sub, links.actuator_status_endpoint, link_security(config))
                 status_sub.connect(links.actuator_status_endpoint)
                 positions = np.zeros(len(lines))
-            print(f"prex emulate rtc: {config.name}, {', '.join(plant.names)} at {config.ao.frame_rate_hz:g} Hz, "
-                  f"telemetry {rtc.endpoints[0]}, static {rtc.endpoints[1]}"
-                  + (f", delay-line status from {links.actuator_status_endpoint}" if status_sub else ""),
-                  file=sys.stderr, flush=True)
+            say(f"prex emulate rtc: {config.name}, {', '.join(plant.names)} at {config.ao.frame_rate_hz:g} Hz, "
+                f"telemetry {rtc.endpoints[0]}, static {rtc.endpoints[1]}"
+                + (f", delay-line status from {links.actuator_status_endpoint}" if status_sub else ""))
             epoch_ns = time.time_ns()
             start = time.perf_counter()
             next_line = start + 1.0
@@ -130,18 +136,18 @@ def _emulate_rtc(config) -> int:
                     behind = now - (start + (tick + 1) * plant.dt_s)
                     where = ("" if positions is None else
                              ", delay lines at " + " ".join(f"{x * 1e6:+.3f}" for x in positions) + " um")
-                    print(f"prex emulate rtc: {step.time_s:7.1f} s, {frames} AO frames, "
-                          f"{max(0.0, behind) * 1e3:.0f} ms behind real time{where}", file=sys.stderr, flush=True)
+                    say(f"prex emulate rtc: {step.time_s:7.1f} s, {frames} AO frames, "
+                        f"{max(0.0, behind) * 1e3:.0f} ms behind real time{where}")
                     next_line = now + 1.0
     finally:
         if status_sub is not None:
             status_sub.close(0)
         context.term()
-    print(f"prex emulate rtc: done, {frames} AO frames", file=sys.stderr)
-    return 0
+    say(f"prex emulate rtc: done, {frames} AO frames")
+    return {"ao_frames": frames}
 
 
-def _emulate_delay_lines(config, seconds: float | None) -> int:
+def _emulate_delay_lines(config, seconds: float | None, say) -> dict:
     import zmq
 
     from hil_sim.nodes.plant_node import link_security, open_delay_line_node
@@ -151,7 +157,7 @@ def _emulate_delay_lines(config, seconds: float | None) -> int:
         with open_delay_line_node(config, link_security(config), context) as node:
             where = (f"commands {config.links.actuator_command_endpoint}, status {config.links.actuator_status_endpoint}"
                      if config.links.actuator == "zmq" else f"CAN {config.links.can.interface}:{config.links.can.channel}")
-            print(f"prex emulate delay-lines: lines {list(node.lines)}, {where}", file=sys.stderr, flush=True)
+            say(f"prex emulate delay-lines: lines {list(node.lines)}, {where}")
             start = time.monotonic()
             next_line = start + 1.0
             while seconds is None or time.monotonic() - start < seconds:
@@ -160,11 +166,11 @@ def _emulate_delay_lines(config, seconds: float | None) -> int:
                 now = time.monotonic()
                 if now >= next_line:
                     modes = [node.nodes[line].mode for line in node.lines]
-                    print("prex emulate delay-lines: " + "  ".join(
+                    say("prex emulate delay-lines: " + "  ".join(
                         f"{line}: {mode} {x * 1e6:+.3f} um" for line, mode, x in zip(node.lines, modes, node.positions_m))
-                        + f"  (messages {node.ledger.received}, statuses {node.status_sent})",
-                        file=sys.stderr, flush=True)
+                        + f"  (messages {node.ledger.received}, statuses {node.status_sent})")
                     next_line = now + 1.0
+            served = {"messages": node.ledger.received, "statuses": node.status_sent}
     finally:
         context.term()
-    return 0
+    return served

@@ -19,7 +19,7 @@ from hil_sim.config import load_plant_config
 from hil_sim.plant import HILPlant
 from hil_sim.recording.recorder import record_run
 
-COMMANDS = ("hil", "wind", "run", "layers", "replay", "tune", "survey")
+COMMANDS = ("hil", "wind", "run", "layers", "replay", "tune", "survey", "emulate", "monitor")
 HEAVY = ("numba", "scipy", "matplotlib", "control", "astropy", "aotpy", "filterpy", "zmq", "can", "distributed")
 
 

@@ -19,18 +19,21 @@ from prex_ctrl.cli.main import build_parser
 ROOT = Path(__file__).resolve().parents[2]
 README = (ROOT / "README.md").read_text()
 GUIDE = (ROOT / "docs" / "user_guide.md").read_text()
-COMMANDS = ("hil", "wind", "run", "layers", "replay", "tune", "survey")
+COMMANDS = ("hil", "wind", "run", "layers", "replay", "tune", "survey", "emulate", "monitor")
 
 
 def command_lines(text: str) -> list[str]:
     """The ``prex ...`` lines of the shell/console code blocks (prompt and comments removed)."""
     lines = []
-    for block in re.findall(r"```(?:bash|console|sh)\n(.*?)```", text, flags=re.S):
+    for kind, block in re.findall(r"```(bash|console|sh)\n(.*?)```", text, flags=re.S):
         for line in block.splitlines():
-            line = line.strip().removeprefix("$ ")
+            line = line.strip()
+            if kind == "console" and not line.startswith("$ "):
+                continue  # the command's output
+            line = line.removeprefix("$ ")
             line = re.sub(r"^\S*/?\.venv/bin/", "", line)
             if line.startswith("prex ") or line == "prex":
-                lines.append(line.split("  #")[0].split(" # ")[0].strip())
+                lines.append(line.split("  #")[0].split(" # ")[0].strip().removesuffix(" &").strip())
     return lines
 
 

@@ -286,8 +286,11 @@ def test_duplicates_reorders_stale_and_spoofed_restarts_are_dropped_without_a_re
             held[name] = parts
             return []
         if k == 3:
+            late = held.pop(name, None)
+            if late is None:  # the mutation began between this telescope's k == 2 and k == 3
+                return [parts]
             counts["stale"] += name == "U1"
-            return [parts, held.pop(name)]
+            return [parts, late]
         if k == 5:                       # 100 frames back, older exposure
             counts["stale"] += name == "U1"
             s, c = good_frame(counter - 100)
