@@ -17,7 +17,6 @@ pass counts per case.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path

@@ -51,7 +51,6 @@ def telemetry(layers, seconds=2.0, rate=500.0, N=9, D=8.2, pix=8, noise_rad=2e-8
     rng = np.random.default_rng(seed)
     d = D / N; dx = d / pix; n = 1024
     yy, xx = np.mgrid[0:N * pix, 0:N * pix] * dx + dx / 2
-    r = np.hypot(yy - D / 2, xx - D / 2)
     sub_r = np.hypot((np.arange(N)[:, None] + .5) * d - D / 2, (np.arange(N)[None, :] + .5) * d - D / 2)
     mask = (sub_r <= D / 2 - d / 2 + 1e-9) & (sub_r >= 1.1)
     T = int(seconds * rate)
