@@ -9,6 +9,7 @@ import pytest
 from hil_sim.plant import HILPlant
 from hil_sim.recording.recorder import record_run
 from hil_sim.config import load_plant_config
+from tests.configs import TWO_UTS_TOML
 
 
 def prex(*args):
@@ -58,18 +59,6 @@ def test_bad_files_are_named_without_a_traceback(tmp_path):
     assert "Traceback" not in result.stderr
 
 
-TWO_UTS_TOML = """base = "vlti_gravity"
-
-[[array.telescopes]]
-name = "U1"
-x_m = -9.925
-y_m = -20.335
-
-[[array.telescopes]]
-name = "U2"
-x_m = 14.887
-y_m = 30.502
-"""
 
 
 def test_hil_smoke_over_the_links(tmp_path):

@@ -12,19 +12,8 @@ import subprocess
 import sys
 
 import pytest
+from tests.configs import TWO_UTS_TOML
 
-TWO_UTS_TOML = """base = "vlti_gravity"
-
-[[array.telescopes]]
-name = "U1"
-x_m = -9.925
-y_m = -20.335
-
-[[array.telescopes]]
-name = "U2"
-x_m = 14.887
-y_m = 30.502
-"""
 
 
 @pytest.mark.slow
