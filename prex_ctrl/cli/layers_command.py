@@ -73,7 +73,8 @@ def register(commands: argparse._SubParsersAction) -> None:
 
 
 def analyse_layers(record, all_subapertures: bool = False, *, window: slice = slice(None),
-                   on_grid: bool = False) -> tuple[LayerReport, WindEstimate, np.ndarray, np.ndarray]:
+                   on_grid: bool = False, pol_slopes: np.ndarray | None = None,
+                   ) -> tuple[LayerReport, WindEstimate, np.ndarray, np.ndarray]:
     """Layers, the classified wind estimate and the maps of one telemetry record.
 
     Parameters
@@ -87,6 +88,8 @@ def analyse_layers(record, all_subapertures: bool = False, *, window: slice = sl
         The frames analysed (``--start-s`` / ``--duration-s``; default all).
     on_grid : bool
         Wind fit with the subapertures at their grid positions (``--on-grid``).
+    pol_slopes : ndarray, optional
+        The record's POL slopes, m/m, when already rebuilt (default: rebuilt here).
 
     Returns
     -------
@@ -104,7 +107,8 @@ def analyse_layers(record, all_subapertures: bool = False, *, window: slice = sl
     from prex_ctrl.estimation.layers.verdict import analyse_telemetry
 
     report, estimate, maps, lags, _ = analyse_telemetry(record, all_subapertures, on_grid=on_grid,
-                                                        max_speed_m_s=MAX_SPEED_M_S, frames=window)
+                                                        max_speed_m_s=MAX_SPEED_M_S, frames=window,
+                                                        pol_slopes=pol_slopes)
     return report, estimate, maps, lags
 
 
@@ -214,12 +218,13 @@ def run(args: argparse.Namespace) -> int:
         source = read_telemetry_source(args.file)
     record = source.record
     window = options.data_window(record.n_frames, record.frame_rate_hz, args.start_s, args.duration_s)
-    problems = telemetry_problems(record, window, pol_slopes_of(record))
+    pol = pol_slopes_of(record)  # once: the data checks and the analysis both read it
+    problems = telemetry_problems(record, window, pol)
     if not args.quiet:
         print("prex layers: covariance maps and layer tracking ...", file=sys.stderr, flush=True)
     try:
         report, estimate, maps, lags = analyse_layers(record, args.all_subapertures, window=window,
-                                                      on_grid=args.on_grid)
+                                                      on_grid=args.on_grid, pol_slopes=pol)
     except ValueError as exc:  # too few frames for any offset: say why in the data's terms
         raise ValueError(f"{args.file}: {'; '.join(problems) or exc}") from None
     reason = verdict_reason(estimate.quality, problems) if report.classification == "none" else None

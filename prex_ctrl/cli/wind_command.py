@@ -39,14 +39,9 @@ def register(commands: argparse._SubParsersAction) -> None:
 
 def pol_slopes_of(record) -> np.ndarray:
     """POL slopes of a telemetry record (given, or rebuilt from the loop data)."""
-    from prex_ctrl.estimation.pol import pol_slopes_batch
+    from prex_ctrl.estimation.pol import record_pol_slopes
 
-    if record.pol_slopes is not None:
-        return record.pol_slopes
-    return pol_slopes_batch(
-        record.residual_slopes, record.dm_commands, record.interaction_matrix,
-        record.subap_mask, record.loop_delay_frames,
-    )
+    return record_pol_slopes(record)
 
 
 def wind_json(estimate: WindEstimate, file: str, reason: str | None = None) -> str:
@@ -91,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         # The verdict prex layers gives the same data: the wind fit judged with the layer profile.
         _, estimate, _, _, _ = analyse_telemetry(record, on_grid=args.on_grid, frames=window,
-                                                 keep_wind_layers=True)
+                                                 keep_wind_layers=True, pol_slopes=pol)
     except ValueError as exc:  # too few frames for any offset: say why in the data's terms
         raise ValueError(f"{args.file}: {'; '.join(problems) or exc}") from None
     reason = verdict_reason(estimate.quality, problems)

@@ -41,6 +41,7 @@ from numpy.typing import ArrayLike, NDArray
 from prex_ctrl.validation import integer_at_least
 
 __all__ = [
+    "record_pol_slopes",
     "INITIAL_POLICIES",
     "PolSlopeReconstructor",
     "pol_slopes_batch",
@@ -382,3 +383,12 @@ def tip_tilt(pol_slopes: ArrayLike, subap_mask: ArrayLike) -> NDArray[np.float64
     with np.errstate(invalid="ignore", divide="ignore"):
         out = np.where(count > 0, total / np.maximum(count, 1), np.nan)
     return out[0] if single else out
+
+
+def record_pol_slopes(record) -> NDArray[np.floating]:
+    """POL slopes of a telemetry record (:mod:`drivers.files`): the recorded ones, or rebuilt
+    from its residual slopes, DM commands and interaction matrix (:func:`pol_slopes_batch`)."""
+    if record.pol_slopes is not None:
+        return record.pol_slopes
+    return pol_slopes_batch(record.residual_slopes, record.dm_commands, record.interaction_matrix,
+                            record.subap_mask, record.loop_delay_frames)

@@ -192,7 +192,8 @@ def apply_verdict(estimate: WindEstimate, report: LayerReport, verdict: Verdict,
 
 
 def analyse_telemetry(record, all_subapertures: bool = False, on_grid: bool = False, max_speed_m_s: float = 25.0,
-                      frames: slice | None = None, keep_wind_layers: bool = False):
+                      frames: slice | None = None, keep_wind_layers: bool = False,
+                      pol_slopes=None):
     """Layers, the wind, the maps and the verdict of one telemetry record.
 
     Parameters
@@ -212,6 +213,9 @@ def analyse_telemetry(record, all_subapertures: bool = False, on_grid: bool = Fa
         The frames analysed (default all).
     keep_wind_layers : bool
         Keep the wind fit's own ``layers`` in the estimate (default: the report's).
+    pol_slopes : ndarray, shape (T, 2, N, N), optional
+        The record's POL slopes, m/m, when the caller has rebuilt them already (default:
+        :func:`prex_ctrl.estimation.pol.record_pol_slopes`).
 
     Returns
     -------
@@ -225,13 +229,9 @@ def analyse_telemetry(record, all_subapertures: bool = False, on_grid: bool = Fa
         Their offsets, frames (0 first).
     verdict : Verdict
     """
-    from prex_ctrl.estimation.pol import pol_slopes_batch
+    from prex_ctrl.estimation.pol import record_pol_slopes
 
-    if record.pol_slopes is not None:
-        pol = record.pol_slopes
-    else:
-        pol = pol_slopes_batch(record.residual_slopes, record.dm_commands, record.interaction_matrix,
-                               record.subap_mask, record.loop_delay_frames)
+    pol = record_pol_slopes(record) if pol_slopes is None else pol_slopes
     if frames is not None:
         pol = pol[frames]
     return analyse_slopes(pol, record.subap_mask, record.frame_rate_hz, record.subap_pitch_m,
