@@ -18,6 +18,8 @@ import zmq
 
 __all__ = ["wait_readable"]
 
+_FD, _EVENTS, _POLLIN = int(zmq.FD), int(zmq.EVENTS), int(zmq.POLLIN)  # plain ints: no enum arithmetic per wait
+
 
 def wait_readable(socket: zmq.Socket, timeout_s: float) -> bool:
     """Wait until ``socket`` has a message to read, for at most ``timeout_s`` seconds.
@@ -40,10 +42,10 @@ def wait_readable(socket: zmq.Socket, timeout_s: float) -> bool:
     50 us by default), where ``zmq_poll`` rounds it to whole milliseconds.
     """
     deadline = time.perf_counter() + float(timeout_s)
-    fd = socket.getsockopt(zmq.FD)
+    fd = socket.getsockopt(_FD)
     while True:
         # Reading ZMQ_EVENTS processes the socket's pending commands and re-arms the edge.
-        if socket.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+        if socket.getsockopt(_EVENTS) & _POLLIN:
             return True
         remaining = deadline - time.perf_counter()
         if remaining <= 0.0:

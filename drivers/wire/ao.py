@@ -53,6 +53,7 @@ __all__ = [
     "AOWireFrame",
     "StaticData",
     "encode_ao_frame",
+    "AOFrameEncoder",
     "decode_ao_frame",
     "AOFrameDecoder",
     "encode_static_request",
@@ -221,6 +222,65 @@ def encode_ao_frame(
         + descriptor(c_code, cmds.shape)
     )
     return [b"ao/" + name, header, byte_view(slopes), byte_view(cmds)]
+
+
+class AOFrameEncoder:
+    """`encode_ao_frame` prepared for one telescope's stream of frames of one shape and dtype.
+
+    A real-time publisher sends the same telescope's frames, of the same shapes, thousands
+    of times a second: the name, the id and the array descriptors are checked and encoded
+    once, here, and each frame then costs one header pack. The messages are byte for byte
+    those of `encode_ao_frame`.
+
+    Parameters
+    ----------
+    telescope_id : int
+        Numeric telescope id, 0 to 65535.
+    telescope : str
+        Telescope name for the topic ``ao/<telescope>`` (printable ASCII, no spaces).
+    slopes_shape : tuple of int
+        ``(2, N, N)``.
+    n_commands : int
+        Number of DM commands, A.
+    dtype : numpy dtype
+        float32 or float64, of both arrays.
+
+    Raises
+    ------
+    ValueError
+        As `encode_ao_frame`, on a bad name, id, shape or dtype.
+    """
+
+    def __init__(self, telescope_id: int, telescope: str, slopes_shape: tuple[int, ...], n_commands: int,
+                 dtype: Any) -> None:
+        # The checks and the descriptors are encode_ao_frame's own, run on an empty frame.
+        probe = encode_ao_frame(telescope_id, 0, 0, np.zeros(slopes_shape, dtype=dtype),
+                                np.zeros(int(n_commands), dtype=dtype), telescope=telescope)
+        self.telescope_id = int(telescope_id)
+        self.dtype = np.dtype(dtype).newbyteorder("<")
+        self.slopes_shape = tuple(int(n) for n in slopes_shape)
+        self.commands_shape = (int(n_commands),)
+        self._topic = bytes(probe[0])
+        self._descriptors = bytes(probe[1])[_AO_FIXED.size:]
+
+    def encode(self, counter: int, timestamp_ns: int, residual_slopes: np.ndarray,
+               commands: np.ndarray) -> list[bytes | memoryview]:
+        """The message of one frame, as `encode_ao_frame` (same parts, same bytes).
+
+        ``residual_slopes`` and ``commands`` must have the prepared shapes and dtype
+        (anything else is passed to `encode_ao_frame`'s checks, and raises there).
+        """
+        counter, timestamp_ns = int(counter), int(timestamp_ns)
+        if (type(residual_slopes) is not np.ndarray or type(commands) is not np.ndarray
+                or residual_slopes.dtype != self.dtype or commands.dtype != self.dtype
+                or residual_slopes.shape != self.slopes_shape or commands.shape != self.commands_shape
+                or not (residual_slopes.flags.c_contiguous and commands.flags.c_contiguous)
+                or not 0 <= counter < 2**63 or not -(2**63) <= timestamp_ns < 2**63):
+            # Not the prepared layout, or out of range: the general encoder converts or raises.
+            return encode_ao_frame(self.telescope_id, counter, timestamp_ns, residual_slopes, commands,
+                                   telescope=self._topic[3:].decode("ascii"))
+        header = _AO_FIXED.pack(AO_MAGIC, VERSION, self.telescope_id, counter, timestamp_ns, 2, 0) + self._descriptors
+        return [self._topic, header, byte_view(residual_slopes), byte_view(commands)]
 
 
 @decoder_safety_net

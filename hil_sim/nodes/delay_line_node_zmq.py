@@ -15,6 +15,7 @@ import zmq
 
 from drivers.wire.actuator import decode_command, encode_status
 from drivers.wire.errors import WireError
+from drivers.zmq_parts import recv_parts, send_parts
 from drivers.zmq_wait import wait_readable
 from hil_sim.nodes.delay_line_node import DelayLineNodeGroup, NodeStatus
 
@@ -102,7 +103,7 @@ class ZmqDelayLineNode(DelayLineNodeGroup):
             # Sub-millisecond: a real-time plant waits here between ticks 1 ms apart.
             if timeout_s > 0 and not wait_readable(self._sub, timeout_s):
                 return None
-            return self._sub.recv_multipart(zmq.NOBLOCK)
+            return recv_parts(self._sub, zmq.NOBLOCK)
         except zmq.Again:
             return None
 
@@ -125,7 +126,7 @@ class ZmqDelayLineNode(DelayLineNodeGroup):
         parts = encode_status(
             status.line, status.sequence_echo, int(self._clock_ns()), status.position_nm, status.faults)
         try:
-            self._pub.send_multipart(parts, zmq.NOBLOCK)
+            send_parts(self._pub, parts, zmq.NOBLOCK)
         except zmq.ZMQError:
             return False
         return True

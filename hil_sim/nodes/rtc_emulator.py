@@ -29,6 +29,7 @@ import zmq
 
 from drivers.wire.fringe import FT_TOPIC, encode_fringe_measurement
 from drivers.wire.ao import (
+    AOFrameEncoder,
     StaticData,
     WireError,
     decode_static_request,
@@ -36,6 +37,7 @@ from drivers.wire.ao import (
     encode_error_reply,
     encode_static_reply,
 )
+from drivers.zmq_parts import send_parts
 from drivers.zmq_security import (
     LinkSecurity,
     authenticator_for,
@@ -121,6 +123,7 @@ class EmulatedRTC:
         self.subscriptions: Counter = Counter()
         self.published: Counter = Counter()
         self.static_requests: Counter = Counter()
+        self._encoders: dict[str, AOFrameEncoder] = {}  # per telescope, prepared on its first frame
         self._server: threading.Thread | None = None
         self._stop = threading.Event()
         self._ft_latency_s: float | None = None
@@ -232,11 +235,18 @@ class EmulatedRTC:
             self.restarts += 1
         if self._counter_base is None:  # the first frame of the new run: every telescope's counter is the same
             self._counter_base = frame_counter
-        parts = encode_ao_frame(
-            static.telescope_id, frame_counter - self._counter_base, timestamp_ns,
-            np.asarray(residual_slopes, dtype=self.dtype), np.asarray(commands, dtype=self.dtype),
-            telescope=telescope,
-        )
+        slopes = np.asarray(residual_slopes, dtype=self.dtype)
+        cmds = np.asarray(commands, dtype=self.dtype)
+        counter = frame_counter - self._counter_base
+        encoder = self._encoders.get(telescope)
+        if encoder is not None and encoder.slopes_shape == slopes.shape and encoder.commands_shape == cmds.shape:
+            parts = encoder.encode(counter, timestamp_ns, slopes, cmds)
+        else:
+            # The general encoder checks this telescope's first frame (and raises on a bad one);
+            # its later frames of the same shapes take the prepared encoder.
+            parts = encode_ao_frame(static.telescope_id, counter, timestamp_ns, slopes, cmds, telescope=telescope)
+            self._encoders[telescope] = AOFrameEncoder(static.telescope_id, telescope, slopes.shape, cmds.size,
+                                                       self.dtype)
         self._send(self._pub, parts, self._faults_for(telescope), clock_s)
 
     def publish_fringe(self, counter: int, timestamp_ns: int, opd_m: Any, *, locked: Any = None,
@@ -405,7 +415,7 @@ class EmulatedRTC:
     def _send(self, socket: zmq.Socket, parts: list[Any], faults: MessageFaults | None, now_s: float) -> None:
         messages = [parts] if faults is None else faults.apply(parts, now_s)
         for message in messages:
-            socket.send_multipart(message)
+            send_parts(socket, message)
             self.published[bytes(message[0])] += 1
 
     def _read_subscriptions(self) -> None:
