@@ -1,8 +1,9 @@
 """The controller's link to the AO real-time computer: telemetry in, static data on request.
 
 `RTCClient` connects to what the RTC binds (docs/protocol.md): a PUB of AO frames
-(``ao/<telescope>``, section 1) and fringe-tracker measurements (``ft``, section 7, on the
-same socket or on a separate endpoint), and a REP for the static data (section 2). The same
+(``ao/<telescope>``, section 1), fringe-tracker measurements (``ft``, section 7) and, when
+asked for, the mirrors' accelerometer samples (``acc``), each on the same socket or on an
+endpoint of its own, and a REP for the static data (section 2). The same
 class talks to the real RTC and to `hil_sim.nodes.rtc_emulator.EmulatedRTC`; only the endpoints
 and keys in the config differ.
 
@@ -50,6 +51,7 @@ from typing import Any
 
 import zmq
 
+from drivers.wire.accelerometer import ACC_TOPIC, AccelerometerSample, decode_accelerometer_sample
 from drivers.wire.fringe import (
     FT_TOPIC,
     FringeWireMeasurement,
@@ -68,11 +70,12 @@ from drivers.wire.frame_check import DEFAULT_MAX_SLOPE_RAD, StaticFrameCheck
 from drivers.wire.ledger import MessageLedger
 from drivers.zmq_security import LinkSecurity, secure_client
 
-__all__ = ["RTCClient", "RTCLinkError", "FrameSet", "OTHER_TOPICS", "FRINGE_TRACKER"]
+__all__ = ["RTCClient", "RTCLinkError", "FrameSet", "OTHER_TOPICS", "FRINGE_TRACKER", "ACCELEROMETERS"]
 
 #: Ledger keys besides the telescopes; a space cannot occur in a telescope name (topic rule).
 OTHER_TOPICS = "other topics"
 FRINGE_TRACKER = "fringe tracker"
+ACCELEROMETERS = "accelerometers"
 
 _AO_PREFIX = b"ao/"
 # Plain ints: flag arithmetic on pyzmq's IntFlag constants runs in Python, per message.
@@ -112,7 +115,7 @@ class FrameSet:
 
 
 class RTCClient:
-    """Receiver of AO telemetry and FT measurements, and static-data client.
+    """Receiver of AO telemetry, FT measurements and accelerometer samples, and static-data client.
 
     Parameters
     ----------
@@ -135,6 +138,10 @@ class RTCClient:
         Static-data attempts before `fetch_static` gives up.
     fringe_endpoint : str, optional
         A separate PUB of FT measurements; by default they come on the telemetry socket.
+    accelerometers : bool, default False
+        Subscribe to the accelerometer samples (topic ``acc``) too.
+    accelerometer_endpoint : str, optional
+        A separate PUB of accelerometer samples; by default they come on the telemetry socket.
     max_pending_sets : int, default 64
         Incomplete sets kept waiting for their last frames.
     receive_queue_messages : int, default 20000
@@ -163,7 +170,9 @@ class RTCClient:
         One per telescope, plus `OTHER_TOPICS` (messages with a bad or unknown topic,
         ``unknown telescope`` for ``ao/<name>`` with a name not configured) and
         `FRINGE_TRACKER` (FT messages; ``shape mismatch`` also for a number of OPDs other
-        than the configured number of baselines).
+        than the configured number of baselines) and, with ``accelerometers``,
+        `ACCELEROMETERS` (``shape mismatch`` also for a number of samples other than the
+        configured number of telescopes; ``duplicate`` and ``stale`` by sample counter).
     gaps : dict of str to int
         Frame counters skipped per telescope: the sum of ``counter - last - 1`` over
         accepted frames (counted from the first frame; reordered frames show as a gap
@@ -189,6 +198,8 @@ class RTCClient:
         request_timeout_s: float = 1.0,
         request_retries: int = 3,
         fringe_endpoint: str | None = None,
+        accelerometers: bool = False,
+        accelerometer_endpoint: str | None = None,
         max_pending_sets: int = 64,
         receive_queue_messages: int = 20_000,
         restart_frames: int = 1000,
@@ -235,6 +246,10 @@ class RTCClient:
         self.telemetry_endpoint = telemetry_endpoint
         self.static_endpoint = static_endpoint
         self.fringe_endpoint = fringe_endpoint
+        if accelerometer_endpoint is not None and not accelerometers:
+            raise ValueError("accelerometer_endpoint is given but accelerometers is False")
+        self.accelerometers = bool(accelerometers)
+        self.accelerometer_endpoint = accelerometer_endpoint
         self.security = security
         self.stall_timeout_s = float(stall_timeout_s)
         self.request_timeout_s = float(request_timeout_s)
@@ -246,6 +261,8 @@ class RTCClient:
         self.ledgers: dict[str, MessageLedger] = {name: MessageLedger(AOFrameDecoder().decode) for name in names}
         self.ledgers[OTHER_TOPICS] = MessageLedger()
         self.ledgers[FRINGE_TRACKER] = MessageLedger()
+        if self.accelerometers:
+            self.ledgers[ACCELEROMETERS] = MessageLedger()
         self.gaps: dict[str, int] = {name: 0 for name in names}
         # Factor of each telescope's slopes to m/m, from its static data (1 until fetched).
         self._slope_factor: dict[str, float] = {name: 1.0 for name in names}
@@ -262,6 +279,8 @@ class RTCClient:
         # woofer step, a reordered one would apply an old error.
         self._last_fringe: int | None = None
         self.fringe_gaps = 0
+        self._last_acc: int | None = None  # the same rules for the accelerometers' samples
+        self.accelerometer_gaps = 0
         self._pending: dict[int, dict[str, AOWireFrame]] = {}
         self._sets_completed = 0
         self._sets_incomplete = 0
@@ -272,10 +291,14 @@ class RTCClient:
         self._req: zmq.Socket | None = None
         self._subs: list[zmq.Socket] = []
         try:
-            telemetry = self._sub(telemetry_endpoint, [_AO_PREFIX] + ([] if fringe_endpoint else [FT_TOPIC]))
+            acc_here = self.accelerometers and accelerometer_endpoint is None
+            telemetry = self._sub(telemetry_endpoint, [_AO_PREFIX] + ([] if fringe_endpoint else [FT_TOPIC])
+                                  + ([ACC_TOPIC] if acc_here else []))
             self._subs.append(telemetry)
             if fringe_endpoint is not None:
                 self._subs.append(self._sub(fringe_endpoint, [FT_TOPIC]))
+            if accelerometer_endpoint is not None:
+                self._subs.append(self._sub(accelerometer_endpoint, [ACC_TOPIC]))
         except BaseException:
             self.close()
             raise
@@ -285,8 +308,8 @@ class RTCClient:
 
     # ------------------------------------------------------------------ telemetry
 
-    def receive(self, timeout_s: float) -> FrameSet | FringeWireMeasurement | None:
-        """The next complete frame set or FT measurement, waiting up to ``timeout_s``.
+    def receive(self, timeout_s: float) -> FrameSet | FringeWireMeasurement | AccelerometerSample | None:
+        """The next complete frame set, FT measurement or accelerometer sample, waiting up to ``timeout_s``.
 
         Every message read is counted in a ledger; malformed messages are dropped by
         reason and never raise.
@@ -298,7 +321,7 @@ class RTCClient:
 
         Returns
         -------
-        FrameSet, FringeWireMeasurement or None
+        FrameSet, FringeWireMeasurement, AccelerometerSample or None
             None if nothing completed within the timeout.
         """
         deadline = time.monotonic() + max(0.0, float(timeout_s))
@@ -337,7 +360,8 @@ class RTCClient:
         -------
         dict
             Per telescope ``{"received", "used", "dropped": {reason: n}, "gaps", "restarts"}``; the same
-            (without gaps) under `OTHER_TOPICS` and `FRINGE_TRACKER`; and ``"frame sets"``:
+            (without gaps) under `OTHER_TOPICS`, with gaps under `FRINGE_TRACKER` (and
+            `ACCELEROMETERS` when subscribed); and ``"frame sets"``:
             ``{"completed", "incomplete", "pending"}``.
         """
         out: dict[str, Any] = {}
@@ -345,6 +369,8 @@ class RTCClient:
             out[name] = {**self.ledgers[name].as_dict(), "gaps": self.gaps[name], "restarts": self.restarts[name]}
         out[OTHER_TOPICS] = self.ledgers[OTHER_TOPICS].as_dict()
         out[FRINGE_TRACKER] = {**self.ledgers[FRINGE_TRACKER].as_dict(), "gaps": self.fringe_gaps}
+        if self.accelerometers:
+            out[ACCELEROMETERS] = {**self.ledgers[ACCELEROMETERS].as_dict(), "gaps": self.accelerometer_gaps}
         out["frame sets"] = {
             "completed": self._sets_completed,
             "incomplete": self._sets_incomplete,
@@ -479,8 +505,8 @@ class RTCClient:
 
     # ------------------------------------------------------------------ private: stream logic
 
-    def _handle(self, parts: list[zmq.Frame]) -> FrameSet | FringeWireMeasurement | None:
-        """Count one message in its ledger; a completed set or FT measurement, else None."""
+    def _handle(self, parts: list[zmq.Frame]) -> FrameSet | FringeWireMeasurement | AccelerometerSample | None:
+        """Count one message in its ledger; a completed set, FT measurement or accelerometer sample, else None."""
         topic = parts[0].bytes if parts else b""
         name = self._by_topic.get(topic)
         if name is not None:
@@ -499,6 +525,8 @@ class RTCClient:
             return self._assemble(name, frame)
         if topic == FT_TOPIC:
             return self._fringe(parts)
+        if topic == ACC_TOPIC and self.accelerometers:
+            return self._accelerometer(parts)
         other = self.ledgers[OTHER_TOPICS]
         if not parts:
             other.drop("missing frames")
@@ -527,6 +555,26 @@ class RTCClient:
             self.fringe_gaps += n - last - 1
         self._last_fringe = n
         return measurement
+
+    def _accelerometer(self, parts: list[zmq.Frame]) -> AccelerometerSample | None:
+        ledger = self.ledgers[ACCELEROMETERS]
+        try:
+            sample = decode_accelerometer_sample(parts)
+        except WireError as exc:
+            ledger.drop(exc.reason)
+            return None
+        if sample.acceleration_m_s2.size != len(self.telescopes):
+            ledger.drop("shape mismatch")
+            return None
+        ledger.use()
+        n, last = sample.counter, self._last_acc
+        if last is not None and n <= last:
+            ledger.reject("duplicate" if n == last else "stale")
+            return None
+        if last is not None and n > last + 1:
+            self.accelerometer_gaps += n - last - 1
+        self._last_acc = n
+        return sample
 
     def _assemble(self, name: str, frame: AOWireFrame) -> FrameSet | None:
         n = frame.counter

@@ -53,6 +53,7 @@ import zmq
 
 from drivers.wire.actuator_states import Command
 from drivers.zmq_security import LinkSecurity
+from hil_sim.nodes.accelerometer_stream import AccelerometerStream
 from hil_sim.nodes.delay_line_node import ReceiptBatch
 from hil_sim.plant import HILPlant
 from hil_sim.stream.closed_plant import StreamPlant
@@ -370,8 +371,11 @@ class PlantNode:
         self.rtc = EmulatedRTC.from_plant(
             self.plant, telemetry_endpoint=links.telemetry_endpoint, static_endpoint=links.static_endpoint,
             security=security, context=self.context, dtype=np.float64,
-            fringe_endpoint=links.fringe_endpoint, **(rtc_options or {}))
+            fringe_endpoint=links.fringe_endpoint, accelerometer_endpoint=links.accelerometer_endpoint,
+            **(rtc_options or {}))
         self.node = open_delay_line_node(config, security, self.context)
+        # With accelerometers.enabled: their samples, before each tick's FT and AO messages.
+        self.accelerometers = AccelerometerStream.for_plant(config, self.plant.seed, self.rtc)
         self._arrivals: SetpointArrivals | None = None  # the run's booking, while one is on
 
     # ------------------------------------------------------------------ start-up
@@ -454,6 +458,8 @@ class PlantNode:
             heard = self.node.setpoints_received() if step.ao_frames else None
             # Timestamps are the plant's clock (simulated exposure times, ns).
             withheld_before = self._withheld_messages()
+            if self.accelerometers is not None:
+                self.accelerometers.publish_due(tick)
             self.rtc.publish_step(step)
             if step.ao_frames:
                 n = arrivals.published()
@@ -549,7 +555,8 @@ class PlantNode:
         return {
             "rtc": {"published": {k.decode(): v for k, v in rtc.published.items()},
                     "static_requests": dict(rtc.static_requests), "restarts": rtc.restarts,
-                    "injected": [dict(f.log) for f in faults]},
+                    "injected": [dict(f.log) for f in faults],
+                    "injected accelerometers": dict(rtc.accelerometer_faults.log) if rtc.accelerometer_faults else {}},
             "node": self.node.counters(),
         }
 

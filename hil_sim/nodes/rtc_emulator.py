@@ -2,7 +2,9 @@
 
 `EmulatedRTC` binds what a real RTC binds (docs/protocol.md, "Who binds"): an XPUB for the
 AO telemetry (topics ``ao/<telescope>``) and fringe-tracker measurements (``ft``), and a REP
-answering static-data requests. The controller's `drivers.rtc_client.RTCClient` cannot tell
+answering static-data requests. It also stands in for the mirrors' accelerometer system
+(``acc``, :meth:`EmulatedRTC.publish_accelerometers`), on the telemetry socket or a PUB of
+its own. The controller's `drivers.rtc_client.RTCClient` cannot tell
 it from the real one except by its endpoints.
 
 The telemetry socket is an XPUB rather than a PUB so that the emulator sees subscriptions
@@ -27,6 +29,7 @@ from typing import Any
 import numpy as np
 import zmq
 
+from drivers.wire.accelerometer import ACC_TOPIC, encode_accelerometer_sample
 from drivers.wire.fringe import FT_TOPIC, encode_fringe_measurement
 from drivers.wire.ao import (
     StaticData,
@@ -75,6 +78,10 @@ class EmulatedRTC:
         Wire dtype of slopes and commands (float32 or float64).
     fringe_endpoint : str, optional
         If given, FT measurements go out on a PUB bound there instead of the telemetry XPUB.
+    accelerometer_endpoint : str, optional
+        If given, accelerometer samples go out on a PUB bound there instead of the telemetry XPUB.
+    accelerometer_faults : MessageFaults, optional
+        Faults on the accelerometer samples (the ``faults`` above never touch them).
     restarts_at_s : sequence of float, optional
         The RTC restarts at these times (s, on the clock of the faults): from the first AO
         frame published at or after each, its frame counter begins again at 0. The
@@ -99,6 +106,8 @@ class EmulatedRTC:
         dtype: Any = np.float32,
         fringe_endpoint: str | None = None,
         restarts_at_s: Sequence[float] = (),
+        accelerometer_endpoint: str | None = None,
+        accelerometer_faults: MessageFaults | None = None,
     ) -> None:
         if not static:
             raise ValueError("static: at least one telescope is needed")
@@ -111,6 +120,7 @@ class EmulatedRTC:
                 raise ValueError(f"faults for unknown telescopes {sorted(unknown)}; known: {sorted(static)}")
         self.static = dict(static)
         self.faults = faults
+        self.accelerometer_faults = accelerometer_faults
         self._restarts_at_s = sorted(float(t) for t in restarts_at_s)
         self._counter_base: int | None = 0  # wire counter = plant counter - base; None: at the next frame
         self.restarts = 0
@@ -123,7 +133,7 @@ class EmulatedRTC:
         self.static_requests: Counter = Counter()
         self._server: threading.Thread | None = None
         self._stop = threading.Event()
-        self._ft_latency_s: float | None = None
+        self._ft_exposure_s: float | None = None
         self._sockets: list[zmq.Socket] = []
         self._own_context = context is None
         self._ctx = zmq.Context() if context is None else context
@@ -147,6 +157,11 @@ class EmulatedRTC:
             if fringe_endpoint is not None:
                 self._ft_pub = self._socket(zmq.PUB)
                 self._fringe_ep = self._bind(self._ft_pub, fringe_endpoint, security)
+            self._acc_pub = self._pub
+            self._accelerometer_ep = None
+            if accelerometer_endpoint is not None:
+                self._acc_pub = self._socket(zmq.PUB)
+                self._accelerometer_ep = self._bind(self._acc_pub, accelerometer_endpoint, security)
         except BaseException:
             self.close()
             raise
@@ -178,7 +193,7 @@ class EmulatedRTC:
             for i, name in enumerate(plant.names)
         }
         rtc = cls(static, **kwargs)
-        rtc._ft_latency_s = float(plant.config.fringe_tracker.latency_s)
+        rtc._ft_exposure_s = 1.0 / float(plant.config.fringe_tracker.rate_hz)
         return rtc
 
     # ------------------------------------------------------------------ endpoints
@@ -192,6 +207,11 @@ class EmulatedRTC:
     def fringe_endpoint(self) -> str | None:
         """The FT PUB's bound endpoint, or None when FT shares the telemetry socket."""
         return self._fringe_ep
+
+    @property
+    def accelerometer_endpoint(self) -> str | None:
+        """The accelerometers' PUB's bound endpoint, or None when they share the telemetry socket."""
+        return self._accelerometer_ep
 
     # ------------------------------------------------------------------ telemetry
 
@@ -260,18 +280,40 @@ class EmulatedRTC:
         faults = self.faults if isinstance(self.faults, MessageFaults) else None
         self._send(self._ft_pub, parts, faults, timestamp_ns * 1e-9 if now_s is None else now_s)
 
+    def publish_accelerometers(self, counter: int, timestamp_ns: int, acceleration_m_s2: Any, *,
+                               now_s: float | None = None) -> None:
+        """Publish one accelerometer sample of every telescope (docs/protocol.md, "Accelerometer samples").
+
+        Parameters
+        ----------
+        counter : int
+            Sample counter.
+        timestamp_ns : int
+            Sample time, ns.
+        acceleration_m_s2 : array_like, shape (T,)
+            OPD-equivalent acceleration per telescope, m/s^2, telescopes in config order.
+        now_s : float, optional
+            Clock of ``accelerometer_faults``, s; default ``timestamp_ns * 1e-9``.
+        """
+        parts = encode_accelerometer_sample(counter, timestamp_ns, acceleration_m_s2)
+        self._send(self._acc_pub, parts, self.accelerometer_faults,
+                   timestamp_ns * 1e-9 if now_s is None else now_s)
+
     def publish_step(self, step: Any, epoch_ns: int = 0) -> int:
         """Publish what one `hil_sim.plant.PlantStep` emitted; the number of messages.
 
         AO frames carry ``epoch_ns + time_s`` as their timestamp; FT measurements the end of
-        their exposure, ``available_s - latency_s`` (needs an emulator from `from_plant`).
+        their exposure (needs an emulator from `from_plant`): the plant's tracker averages
+        samples taken at instants, each of which stands for the tick centred on it, so the
+        exposure ends half an exposure after its samples' centroid ``time_s``, and a
+        receiver's ``end - 1 / (2 rate)`` is the centroid the measurement refers to.
         FT measurements go first, as the in-process loop hands them to the controller: on one
         socket the order holds, so the woofer sees a tick's measurement before its AO frame.
         """
-        if step.fringe_measurements and self._ft_latency_s is None:
-            raise RuntimeError("publish_step needs the FT latency: build the emulator with from_plant")
+        if step.fringe_measurements and self._ft_exposure_s is None:
+            raise RuntimeError("publish_step needs the FT's exposure: build the emulator with from_plant")
         for m in step.fringe_measurements:
-            end_s = m.available_s - self._ft_latency_s
+            end_s = m.time_s + 0.5 * self._ft_exposure_s
             self.publish_fringe(m.index, epoch_ns + round(end_s * 1e9), m.opd_m, locked=m.locked, now_s=step.time_s)
         for frame in step.ao_frames:
             self.publish_frame(
@@ -282,10 +324,10 @@ class EmulatedRTC:
 
     def flush(self) -> None:
         """Send messages that the faults hold back (reorder) at the end of a stream."""
-        for faults in self._all_faults():
+        for faults in self._all_faults() + ([self.accelerometer_faults] if self.accelerometer_faults else []):
             for message in faults.flush():
                 topic = bytes(message[0])
-                socket = self._ft_pub if topic == FT_TOPIC else self._pub
+                socket = {FT_TOPIC: self._ft_pub, ACC_TOPIC: self._acc_pub}.get(topic, self._pub)
                 socket.send_multipart(message)
                 self.published[topic] += 1
 

@@ -330,6 +330,8 @@ class LinksConfig:
         RTC static-data REP.
     fringe_endpoint : str or None
         Fringe-tracker measurements PUB; None = on the telemetry socket.
+    accelerometer_endpoint : str or None
+        Accelerometer samples PUB (``accelerometers.enabled``); None = on the telemetry socket.
     status_endpoint : str
         Controller status PUB (the controller binds).
     status_rate_hz : float
@@ -379,6 +381,7 @@ class LinksConfig:
     telemetry_endpoint: str = "ipc:///tmp/prex-rtc-telemetry"
     static_endpoint: str = "ipc:///tmp/prex-rtc-static"
     fringe_endpoint: str | None = None
+    accelerometer_endpoint: str | None = None
     status_endpoint: str = "ipc:///tmp/prex-status"
     status_rate_hz: float = bounded(0.1, 1000.0, default=10.0)
     stall_timeout_s: float = bounded(1e-3, 60.0, default=0.1)
@@ -455,6 +458,9 @@ class AccelerometersConfig:
     noise_m_s2_rthz : float
         White noise floor, m/s^2/sqrt(Hz) OPD-equivalent. Assumption: 2e-5 (a seismic piezo
         accelerometer's floor of a few ug/sqrt(Hz) at 10-100 Hz).
+    stall_timeout_s : float
+        The controller node (``prex run``): no sample for this long on the frame clock and the
+        stream is stale; the feed-forward stops and the woofer goes on with the FT alone, s.
     """
 
     enabled: bool = False
@@ -462,6 +468,7 @@ class AccelerometersConfig:
     highpass_hz: float = positive(default=1.0)
     lowpass_hz: float = positive(default=400.0)
     noise_m_s2_rthz: float = non_negative(default=2e-5)
+    stall_timeout_s: float = bounded(1e-3, 60.0, default=0.05)
 
     def check(self, path: str) -> None:
         if not self.highpass_hz < self.lowpass_hz < 0.5 * self.rate_hz:

@@ -463,6 +463,14 @@ class TwoStageController:
             raise ValueError(f"acceleration_m_s2 must be finite with shape ({self._n},), got {a!r}")
         self.woofer.on_acceleration(a @ self._b.T, time_s)  # type: ignore[union-attr]
 
+    def accelerometers_stalled(self) -> None:
+        """The accelerometers' stream stopped: the state-space woofer goes on with the FT alone
+        (:meth:`~prex_ctrl.control.woofer_state_space.StateSpaceWoofer.accelerometers_stalled`);
+        the next sample (:meth:`on_accelerometers`) brings them back."""
+        if not self._predictive:
+            raise ValueError("accelerometers feed the state-space woofer only (woofer_model='state_space')")
+        self.woofer.accelerometers_stalled()  # type: ignore[union-attr]
+
     def set_feedforward(self, delay_lines_m: ArrayLike) -> None:
         """Feed-forward correction per delay line (m), added to every request until replaced.
 

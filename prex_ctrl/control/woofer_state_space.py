@@ -482,6 +482,21 @@ class StateSpaceWoofer:
         self._acc_v[i] = a
         self._acc_n += 1
 
+    def accelerometers_stalled(self) -> None:
+        """The accelerometers' stream stopped: back to the FT alone until samples come again.
+
+        The samples kept are forgotten (a series with a hole would identify false lines, and
+        none of them can fall in a later exposure) and every baseline is re-identified now on
+        the FT's series alone, so a line only the accelerometers saw (above the FT's Nyquist
+        frequency) leaves the model instead of being predicted blind. The next sample
+        (:meth:`on_acceleration`) starts a new series.
+        """
+        if self.accelerometer is None:
+            raise ValueError("this woofer was built without accelerometer= (their band and noise)")
+        self._acc_t.fill(-np.inf)
+        self._acc_n = 0
+        self._identify()
+
     def command_at(self, now_s: float) -> NDArray[np.float64]:
         """The command to send at ``now_s`` (s), per baseline, m; recorded as applied (see :meth:`clamp`)."""
         self._now = now_s

@@ -59,7 +59,7 @@ def private_links(config: PlantConfig, directory: Path, transport: Transport = "
     (an ``ipc://`` one, with ``transport="ipc"``) replaces the private status endpoint: a
     display watches the run there.
     """
-    names = ("telemetry", "static", "status", "dl-command", "dl-status")
+    names = ("telemetry", "static", "status", "dl-command", "dl-status", "accelerometers")
     if transport == "ipc":
         ep = {n: f"ipc://{directory / n}" for n in names}
         security = dataclasses.replace(config.links.security, curve=False, allow_plain=True)
@@ -90,8 +90,11 @@ def private_links(config: PlantConfig, directory: Path, transport: Transport = "
         # private folder, does not leave the host.
         can = dataclasses.replace(can, interface=CROSS_PROCESS_CAN_INTERFACE,
                                   channel=str(directory / "can"), port=None)
+    # Accelerometer samples share the telemetry socket unless the config gives them one.
+    acc_ep = None if config.links.accelerometer_endpoint is None else ep["accelerometers"]
     links = dataclasses.replace(
         config.links, telemetry_endpoint=ep["telemetry"], static_endpoint=ep["static"],
+        accelerometer_endpoint=acc_ep,
         status_endpoint=ep["status"], actuator_command_endpoint=ep["dl-command"],
         actuator_status_endpoint=ep["dl-status"], actuator=actuator, can=can, security=security)
     return dataclasses.replace(config, links=links)
@@ -230,7 +233,9 @@ def run_over_links(
     setpoints, pistons, gate = _per_frame(node.log, len(truth.frame_time_s), len(names))
     loop = woofer_loop("integrator", woofer_gain, config.fringe_tracker.rate_hz, chain_latency_s(config))
     counters = dict(node.controller.counters)
-    counters["links"] = {"controller": node.status()["counters"], "plant": truth.counters,
+    status = node.status()
+    counters["links"] = {"controller": status["counters"], "verdict": status["verdict"],
+                         "accelerometers": status["accelerometers"], "plant": truth.counters,
                          "late_frames": truth.late_frames}
     return ClosedLoopResult(
         mode=mode, baselines=[b.name for b in geometry.baselines], rms_m=rms, within_quarter_wave=within,

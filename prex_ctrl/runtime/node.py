@@ -12,6 +12,11 @@ Policy, per event:
 
 - a complete AO frame set -> P-REx update -> setpoints -> actuator (one command per frame);
 - an FT measurement -> woofer update (applied with the next frame's setpoints);
+- with ``accelerometers.enabled`` and the state-space woofer, an accelerometer sample -> the
+  woofer's second measurement of the vibration lines
+  (:class:`~prex_ctrl.runtime.accelerometer_feed.AccelerometerFeed`); no sample for
+  ``accelerometers.stall_timeout_s`` of frame time -> the feed-forward stops, the woofer goes
+  on with the FT alone and the status says ``degraded`` until samples come again;
 - telemetry stalled longer than ``links.stall_timeout_s`` -> the tweeter is frozen (no
   frames, no increments) and the actuator holds its position; the first new frame set
   resumes tracking;
@@ -35,7 +40,10 @@ Policy, per event:
 
 Time inside the controller, the actuator backend's clock included, is
 ``frame_counter / frame_rate`` (the counter is authoritative, docs/conventions.md), so a
-lock-stepped HIL run is the in-process run of the same seed.
+lock-stepped HIL run is the in-process run of the same seed. The FT's exposures and the
+accelerometers' samples are put on that clock through the last frame set's timestamp
+(:class:`~prex_ctrl.runtime.sender_clock.SenderClock`); an exposure's time is its centroid,
+half an exposure before its stamped end.
 
 What is built (pipeline, controller, backend options) comes from :mod:`prex_ctrl.runtime.assembly`,
 the functions the in-process harness uses too; what is reported, from
@@ -51,12 +59,14 @@ from itertools import combinations
 
 import numpy as np
 
-from prex_ctrl.control.modes import MODE_PREX_WOOFER
+from prex_ctrl.control.modes import MODE_OPEN, MODE_PREX_WOOFER
 from prex_ctrl.config import Config
 from prex_ctrl.estimation.pipeline import PrexPipeline
 from prex_ctrl.estimation.wind_fit_runner import warm_up_slopes
+from prex_ctrl.runtime.accelerometer_feed import LIVE, STALE, AccelerometerFeed
 from prex_ctrl.runtime.assembly import actuator_options, geometry_from_static, make_controller, make_pipeline
 from prex_ctrl.runtime.status import PROTOCOL, ControllerLog, StatusPublisher, gain_calibration_status, status_message
+from prex_ctrl.runtime.sender_clock import SenderClock
 from prex_ctrl.runtime.status_series import ResidualOpdSeries, display_fields
 
 __all__ = ["FIT_HISTORY_UNRECORDED", "PROTOCOL", "ControllerLog", "ControllerNode", "RTCRestartError",
@@ -142,11 +152,16 @@ class ControllerNode:
         self._own_context = context is None
         self.context = zmq.Context() if context is None else context
         self.security = LinkSecurity(**dataclasses.asdict(links.security))
+        # The accelerometers feed the state-space woofer only, and nothing in open mode.
+        self._with_accelerometers = (config.accelerometers.enabled and mode != MODE_OPEN
+                                     and config.controller.woofer_model == "state_space")
         self.rtc = RTCClient(
             links.telemetry_endpoint, links.static_endpoint, self.names, security=self.security,
             context=self.context, stall_timeout_s=links.stall_timeout_s,
             request_timeout_s=links.request_timeout_s, request_retries=links.request_retries,
-            fringe_endpoint=links.fringe_endpoint, pixel_scale_arcsec=links.rtc_pixel_scale_arcsec,
+            fringe_endpoint=links.fringe_endpoint, accelerometers=self._with_accelerometers,
+            accelerometer_endpoint=links.accelerometer_endpoint if self._with_accelerometers else None,
+            pixel_scale_arcsec=links.rtc_pixel_scale_arcsec,
             max_slope_rad=links.max_slope_rad, max_command=links.max_dm_command)
         self.pipeline = None
         self.actuator = None
@@ -184,6 +199,10 @@ class ControllerNode:
             self._release()
             raise
         self._busy_poll = bool(links.busy_poll)
+        self.clock = SenderClock()
+        acc = config.accelerometers
+        self.accelerometers = (AccelerometerFeed(self.controller, acc.rate_hz, acc.stall_timeout_s, self.clock)
+                               if self._with_accelerometers else None)
         self.frozen = False
         self.freezes = 0
         self.last_counter: int | None = None
@@ -242,15 +261,21 @@ class ControllerNode:
 
     def step(self, timeout_s: float) -> bool:
         """Handle at most one event; True if an AO frame set was acted on."""
+        from drivers.wire.accelerometer import AccelerometerSample
         from drivers.wire.fringe import FringeWireMeasurement
         from drivers.rtc_client import FrameSet
 
         event = self._receive(timeout_s)
         now = time.monotonic()
         acted = False
-        if isinstance(event, FringeWireMeasurement):
+        if isinstance(event, AccelerometerSample):
+            self.accelerometers.on_sample(event)
+        elif isinstance(event, FringeWireMeasurement):
+            # Stamped at the exposure's end: its centroid is half an exposure earlier.
+            end_s = self.clock.time_s(event.timestamp_ns)
+            centroid_s = None if end_s is None else end_s - 0.5 / self.config.fringe_tracker.rate_hz
             # The controller masks (and counts) the unlocked baselines; the status shows no value for them.
-            self.controller.on_fringe_measurement(event.opd_m, locked=event.locked)
+            self.controller.on_fringe_measurement(event.opd_m, centroid_s, locked=event.locked)
             self.residual.add(event.opd_m if event.locked.all() else np.where(event.locked, event.opd_m, np.nan))
         elif isinstance(event, FrameSet):
             self._on_frame_set(event)
@@ -336,6 +361,9 @@ class ControllerNode:
         cmd = np.stack([frames.frames[name].commands for name in self.names])
         index = frames.frame_counter + self._index_offset
         t = index / self.frame_rate_hz
+        self.clock.set_reference(t, frames.timestamp_ns)
+        if self.accelerometers is not None:
+            self.accelerometers.on_frame_set(t)
         out = self.pipeline.on_frames(res, cmd, t)
         self._waiting_for_fit = False
         if self.mode == MODE_PREX_WOOFER:
@@ -433,7 +461,8 @@ class ControllerNode:
         """``waiting``, ``ok``, ``degraded``, ``frozen`` or ``safe`` (with the reason), as in the status message.
 
         ``ok`` only while frame sets are acted on (none yet: ``waiting``; none for the stall
-        timeout: ``frozen``) and every helper is alive (``degraded`` otherwise).
+        timeout: ``frozen``), every helper is alive and, when the woofer uses them, the
+        accelerometers' samples come (``degraded`` otherwise).
         """
         if self.actuator.state == "safe":
             reason = self.actuator.alarms[-1] if self.actuator.alarms else "fault"
@@ -446,6 +475,9 @@ class ControllerNode:
             return "frozen: telemetry stalled"
         if self._worker_lost:
             return "degraded: wind-fit worker lost, fits inline"
+        if self.accelerometers is not None and self.accelerometers.state != LIVE:
+            what = "stalled" if self.accelerometers.state == STALE else "no sample yet"
+            return f"degraded: accelerometers {what}, woofer on the FT alone"
         return "ok"
 
     def status(self) -> dict:
@@ -462,6 +494,8 @@ class ControllerNode:
                                  lines=self.actuator.lines, setpoints_m=self._last_setpoints,
                                  frame_counter=self.last_counter, verdict=self.verdict(), counters=counters,
                                  gain_calibration=gain_calibration_status(self.names, self.controller.calibration))
+        message["accelerometers"] = ({"state": "off"} if self.accelerometers is None
+                                     else self.accelerometers.status())
         message.update(self._display_fields())
         return message
 

@@ -372,7 +372,7 @@ def test_client_gets_static_data_and_the_plant_s_stream(plant, rtc, client):
                 truth = {m.index: m for m in step.fringe_measurements}[msg.counter]
                 np.testing.assert_array_equal(msg.opd_m, truth.opd_m)
                 assert msg.opd_m.shape == (3,)  # U1U2, U1U3, U2U3
-                end_s = truth.available_s - plant.config.fringe_tracker.latency_s
+                end_s = truth.time_s + 0.5 / plant.config.fringe_tracker.rate_hz  # the centroid + half an exposure
                 assert msg.timestamp_ns == EPOCH_NS + round(end_s * 1e9)
                 ft_seen += 1
     assert client.receive(0.05) is None  # nothing more than was published

@@ -161,7 +161,7 @@ def test_plant_stream_arrives_whole_over_curve_tcp(plant, tmp_path):
                     match = [f for f in step.fringe_measurements if f.index == item.counter]
                     assert len(match) == 1
                     np.testing.assert_array_equal(item.opd_m, match[0].opd_m)
-                    end_s = match[0].available_s - plant.config.fringe_tracker.latency_s
+                    end_s = match[0].time_s + 0.5 / plant.config.fringe_tracker.rate_hz  # the centroid + half an exposure
                     assert item.timestamp_ns == epoch_ns + round(end_s * 1e9)
         assert sets == 300 and fringes > 500
         counters = client.counters()
