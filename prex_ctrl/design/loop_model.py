@@ -316,6 +316,22 @@ class LoopModel:
             raise ValueError(f"f_min_hz must be below the Nyquist frequency {self.nyquist_hz:g} Hz, got {f_min_hz!r}")
         return np.geomspace(f_min, self.nyquist_hz, int(n))
 
+    @property
+    def ramp_error_s(self) -> float:
+        r"""The loop's velocity-error constant, s: a steady OPD drift ``v`` (m/s) leaves a constant
+        residual ``v * ramp_error_s`` (m).
+
+        :math:`\lim_{f\to 0} |R(f)| / (2\pi f)` (:meth:`response`), evaluated at
+        :math:`f = 10^{-7}` of the Nyquist frequency, where :math:`R \propto f` for a loop with
+        integral action; for the integrator with a pure delay it is ``dt / gain``. A loop without
+        integral action (leaky) has :math:`R(0) \ne 0` and no finite constant: inf.
+        """
+        f0 = 1e-7 * self.nyquist_hz
+        r = np.abs(self.response(np.array([f0, 2.0 * f0])).true_rejection)
+        if not self.stable or r[1] > 2.0 * r[0] * (1.0 + 1e-3) or r[1] < 2.0 * r[0] * (1.0 - 1e-3):
+            return math.inf  # not proportional to f near 0: no integral action
+        return float(r[0] / (2.0 * math.pi * f0))
+
     def response(self, f_hz: ArrayLike | None = None) -> LoopResponse:
         r"""Frequency responses at ``f_hz`` (Hz; default :meth:`frequency_grid`), ``z = exp(2 pi i f dt)``.
 

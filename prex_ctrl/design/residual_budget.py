@@ -24,6 +24,18 @@ if the loop neither saw nor corrected it (not a bound either way: folded power c
 where :math:`|S| > 1`). With an ``actuator`` the true residual is
 approximated by the exposure-mean one plus the within-exposure term of ``x``.
 
+**Drift** (``drift_m_s``): the PSD of a finite record holds its fluctuations, not its mean
+rate :math:`v = (x_{\rm end} - x_{\rm start}) / T_{\rm rec}` (a ramp has no stationary
+spectrum), yet a loop with integral action leaves a ramp a constant lag, which the residual's
+rms over the record counts in full (its mean is not removed):
+
+.. math:: \sigma_{\rm drift}^2 = (v\,K_v)^2, \qquad K_v = \lim_{f\to 0} |R(f)| / (2\pi f)
+
+(:attr:`~prex_ctrl.design.loop_model.LoopModel.ramp_error_s`; ``T / g`` for the integrator).
+Atmospheric piston drifts by ~1 um/s over a few seconds: at ``g = 0.17`` and 1 kHz that is
+~6 nm of lag, and the record's spectrum must then also keep its lowest frequencies (see
+``prex_ctrl.hil.in_process.tune_from_open_loop``).
+
 **Complementary split with P-REx** (:func:`woofer_input_psd`): P-REx's command is
 high-passed at the crossover :math:`f_c` at the AO rate
 (:func:`prex_ctrl.control.highpass.crossover_highpass`) and the woofer owns what is below,
@@ -52,6 +64,7 @@ __all__ = [
     "ALIASING_MODES",
     "residual_budget",
     "residual_terms",
+    "drift_term",
     "predicted_residual_rms",
     "woofer_input_psd",
 ]
@@ -75,16 +88,19 @@ class ResidualBudget:
         ``residual="exposure_mean"``).
     noise_m2 : float or ndarray
         FT noise propagated to the residual.
+    drift_m2 : float or ndarray
+        The constant lag a steady drift leaves (module docstring, "Drift"); 0 without one.
     """
 
     servo_m2: float | NDArray[np.float64]
     intra_exposure_m2: float | NDArray[np.float64]
     noise_m2: float | NDArray[np.float64]
+    drift_m2: float | NDArray[np.float64] = 0.0
 
     @property
     def total_m2(self) -> float | NDArray[np.float64]:
         """Total residual variance, m^2."""
-        return self.servo_m2 + self.intra_exposure_m2 + self.noise_m2
+        return self.servo_m2 + self.intra_exposure_m2 + self.noise_m2 + self.drift_m2
 
     @property
     def rms_m(self) -> float | NDArray[np.float64]:
@@ -121,6 +137,31 @@ def residual_terms(loop: LoopModel, f: NDArray[np.float64], psd: NDArray[np.floa
     return servo, intra, np.broadcast_to(noise_var * noise_gain, servo.shape).astype(float)
 
 
+def drift_term(loop: LoopModel, drift_m_s: float | ArrayLike | None, shape: tuple[int, ...] = ()
+               ) -> float | NDArray[np.float64]:
+    """The drift's lag variance :math:`(v K_v)^2`, m^2 (module docstring, "Drift"); 0 for None.
+
+    Raises
+    ------
+    ValueError
+        If ``drift_m_s`` is not finite or does not broadcast against ``shape``.
+    """
+    if drift_m_s is None:
+        return 0.0
+    v = np.asarray(drift_m_s, dtype=float)
+    if not np.isfinite(v).all():
+        raise ValueError(f"drift_m_s must be finite (m/s), got {drift_m_s!r}")
+    try:
+        np.broadcast_shapes(v.shape, shape)
+    except ValueError as exc:
+        raise ValueError(f"drift_m_s of shape {v.shape} does not broadcast against the PSD's "
+                         f"leading shape {shape}") from exc
+    k = loop.ramp_error_s
+    if not math.isfinite(k):
+        return np.where(v == 0.0, 0.0, math.inf) if v.ndim else (0.0 if v == 0.0 else math.inf)
+    return (v * k) ** 2
+
+
 def residual_budget(
     loop: LoopModel,
     f_hz: ArrayLike,
@@ -129,6 +170,7 @@ def residual_budget(
     *,
     residual: Literal["true", "exposure_mean"] = "true",
     aliasing: Literal["fold", "ignore"] = "fold",
+    drift_m_s: float | ArrayLike | None = None,
 ) -> ResidualBudget:
     r"""Predicted residual OPD variance of the closed woofer loop, by term (module docstring).
 
@@ -149,6 +191,9 @@ def residual_budget(
     aliasing : {"fold", "ignore"}, default "fold"
         Power above the FT Nyquist frequency folded through the loop (exact), or counted
         in full (unrejected; not conservative where the alias falls on :math:`|S| > 1`).
+    drift_m_s : float or array_like, optional
+        Mean OPD rate of the record the PSD was taken on, m/s (broadcast against the leading
+        axes): adds the lag it leaves (``drift_m2``, module docstring). None: no drift term.
 
     Returns
     -------
@@ -170,8 +215,9 @@ def residual_budget(
     check_choice(residual, "residual", RESIDUALS)
     check_choice(aliasing, "aliasing", ALIASING_MODES)
     servo, intra, noise = residual_terms(loop, f, psd, sigma**2, residual, aliasing)
-    shape = np.broadcast_shapes(sigma.shape, psd.shape[:-1])
-    out = [np.broadcast_to(x, shape) for x in (servo, intra, noise)]
+    drift = drift_term(loop, drift_m_s, psd.shape[:-1])
+    shape = np.broadcast_shapes(sigma.shape, psd.shape[:-1], np.shape(drift))
+    out = [np.broadcast_to(x, shape) for x in (servo, intra, noise, drift)]
     if not shape:
         return ResidualBudget(*(float(x) for x in out))
     return ResidualBudget(*(np.array(x) for x in out))

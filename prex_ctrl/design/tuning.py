@@ -28,6 +28,7 @@ from prex_ctrl.design.residual_budget import (
     ALIASING_MODES,
     RESIDUALS,
     ResidualBudget,
+    drift_term,
     residual_budget,
     residual_terms,
     woofer_input_psd,
@@ -112,6 +113,7 @@ def tune(
     residual: Literal["true", "exposure_mean"] = "true",
     aliasing: Literal["fold", "ignore"] = "fold",
     refine: bool = True,
+    drift_m_s: float | ArrayLike | None = None,
 ) -> TuningResult:
     r"""Woofer gain (and P-REx crossover) minimising the predicted residual OPD, within the margins.
 
@@ -150,6 +152,9 @@ def tune(
         See :func:`woofer_input_psd`, :func:`woofer_loop`, :func:`residual_budget`.
     refine : bool, default True
         Refine the gain between grid points.
+    drift_m_s : float or array_like, optional
+        Mean OPD rate of the record the PSD comes from, m/s (per leading axis): each design's
+        residual then holds the lag it leaves (:func:`~prex_ctrl.design.residual_budget.drift_term`).
 
     Returns
     -------
@@ -206,7 +211,7 @@ def tune(
     def variances(loop: LoopModel) -> NDArray[np.float64]:
         """Mean residual variance over the leading axes, one per crossover, m^2."""
         servo, intra, noise = residual_terms(loop, f, inputs, noise_var, residual, aliasing)
-        total = servo + intra + noise
+        total = servo + intra + noise + drift_term(loop, drift_m_s, lead)
         return total.reshape(c_grid.size, -1).mean(axis=1)
 
     loops = [build(float(g)) for g in g_grid]
@@ -269,7 +274,8 @@ def tune(
                     best_loop, best_var, best_j = lp, float(v[j]), j
 
     fc = float(c_grid[best_j])
-    budget = residual_budget(best_loop, f, inputs[best_j], sigma, residual=residual, aliasing=aliasing)
+    budget = residual_budget(best_loop, f, inputs[best_j], sigma, residual=residual, aliasing=aliasing,
+                             drift_m_s=drift_m_s)
     return TuningResult(
         gain=best_loop.gain,
         crossover_hz=fc if use_prex else None,

@@ -224,24 +224,46 @@ def _opd_psd(x: np.ndarray, rate: float, nperseg: int | None = None) -> tuple[np
     return f, p.real
 
 
+def _record_psd(x: np.ndarray, rate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    r"""The whole record's spectrum and mean rate per column: ``(f, psd, drift_m_s)``.
+
+    The periodogram of the first differences over the whole record, rectangular window, mean
+    kept, divided by :math:`|D|^2 = 4\sin^2(\pi f/\mathrm{rate})` (DC dropped), and the mean
+    rate ``mean(diff) * rate``. By Parseval the differences' power is all there: the
+    velocity's slow wander, which a Welch estimate on 4-s Hann segments with their mean
+    removed loses (below ~0.5 Hz and the record's mean rate), and which is what an
+    integrator's residual over the record is made of (its lag follows the OPD's rate; docs:
+    :mod:`prex_ctrl.design.residual_budget`, "Drift"). Differencing flattens the spectrum, so
+    the rectangular window's leakage is harmless.
+    """
+    dx = np.diff(x, axis=0)
+    f, p = signal.periodogram(dx, fs=rate, window="boxcar", detrend=False, axis=0, scaling="density")
+    gain = 4.0 * np.sin(np.pi * f / rate) ** 2
+    return f[1:], (p[1:] / gain[1:, None]).T, dx.mean(axis=0) * rate
+
+
 def tune_from_open_loop(config: PlantConfig, open_result: ClosedLoopResult, prex: bool,
                         noise_rms_m: float) -> TuningResult:
     """Tune the woofer (and with ``prex`` the crossover) on an open-loop run's spectra.
 
     The OPD PSD is that of the true OPD at the AO frames after ``settle_s`` (per baseline); with
     ``prex`` the P-REx OPD's PSD and its cross-spectrum with the true OPD enter the exact
-    woofer-input model of :func:`prex_ctrl.design.residual_budget.woofer_input_psd`.
+    woofer-input model of :func:`prex_ctrl.design.residual_budget.woofer_input_psd`. The
+    woofer alone is tuned on the record's whole spectrum and its mean rate
+    (:func:`_record_psd`), which the residual over the record depends on; with ``prex`` the
+    spectra are Welch estimates on 4-s segments (their cross-spectrum needs the averaging).
     """
     sel = open_result.settled_frames
     rate = config.ao.frame_rate_hz
     x = open_result.frame_true_opd_m[sel]
-    f, px = _opd_psd(x, rate)
     # The woofer's least-squares map keeps only the closure-consistent part of the
     # measurements, which averages the redundant baselines' independent noise.
     noise_rms_m *= np.sqrt(BaselineToDelayLines(len(config.array.telescopes)).noise_variance_factor)
     kwargs = dict(rate_hz=config.fringe_tracker.rate_hz, latency_s=chain_latency_s(config), ao_rate_hz=rate)
     if not prex:
-        return tune(px, f, noise_rms_m, **kwargs)
+        f, px, drift = _record_psd(x, rate)
+        return tune(px, f, noise_rms_m, drift_m_s=drift, **kwargs)
+    f, px = _opd_psd(x, rate)
     p = open_result.prex_opd_m[sel]
     nperseg = min(x.shape[0] - 1, int(4 * rate))
     _, pp = _opd_psd(p, rate, nperseg)

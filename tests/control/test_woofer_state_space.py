@@ -178,3 +178,56 @@ def test_accelerometers_make_a_line_above_the_ft_nyquist_frequency_a_mode_and_re
     assert any(abs(m.frequency_hz - f_line) < 0.5 for m in w_acc.modes[0])
     gain_db = 10 * math.log10(line_power(t, r_acc, f_line, 3.0) / line_power(t, r_ft, f_line, 3.0))
     assert gain_db <= -6.0, f"accelerometers only {gain_db:.1f} dB"
+
+
+def test_a_stalled_accelerometer_stream_leaves_the_lines_only_it_showed_and_the_loop_on_the_ft():
+    """FT at 100 Hz, a 72 Hz line seen only by the accelerometers: when their stream stops,
+    the woofer forgets it at once (no blind prediction of a line it can no longer see), and
+    the loop goes on as the FT-only woofer does."""
+    from scipy import signal
+
+    ft_rate, noise, f_line, rms = 100.0, 50e-9, 72.0, 70e-9
+    tick, n, stop = 1e-3, 8000, 5000
+    rng = np.random.default_rng(4)
+    t = np.arange(n) * tick
+    w = 2 * math.pi * f_line
+    x = math.sqrt(2) * rms * np.sin(w * t + 0.4)
+    sos = signal.butter(2, [1.0, 400.0], btype="bandpass", fs=1 / tick, output="sos")
+    acc = signal.sosfilt(sos, -w * w * x) + 2e-5 * math.sqrt(500.0) * rng.standard_normal(n)
+    spec = {"rate_hz": 1000.0, "highpass_hz": 1.0, "lowpass_hz": 400.0, "noise_m_s2_rthz": 2e-5}
+
+    def run(acc_until):
+        woofer = StateSpaceWoofer(0.3, ft_rate, 1, noise, command_delay_s=1.5e-3, hold_s=2e-3,
+                                  accelerometer=spec)
+        noise_rng = np.random.default_rng(9)
+        applied = np.zeros(n + 3)
+        residual = np.empty(n)
+        acc_sum, pending, modes_at_stop = 0.0, [], None
+        for k in range(n):
+            if k < acc_until:
+                woofer.on_acceleration([acc[k]], k * tick)
+            elif k == acc_until:
+                before = list(woofer.modes[0])
+                woofer.accelerometers_stalled()
+                modes_at_stop = (before, list(woofer.modes[0]))
+            residual[k] = x[k] - applied[k]
+            acc_sum += residual[k]
+            if (k + 1) % 10 == 0:
+                pending.append((k + 3, acc_sum / 10 + noise * noise_rng.standard_normal(), (k - 4.5) * tick))
+                acc_sum = 0.0
+            while pending and pending[0][0] <= k + 1:
+                _, m, centroid = pending.pop(0)
+                woofer.step([m], centroid)
+            if (k + 1) % 2 == 0:
+                applied[k + 3:] = woofer.command_at((k + 1) * tick)[0]
+        return residual, modes_at_stop
+
+    r_stop, (before, after) = run(stop)
+    assert any(abs(m.frequency_hz - f_line) < 0.5 for m in before)
+    assert not any(abs(m.frequency_hz - f_line) < 0.5 for m in after)
+    r_ft, _ = run(0)  # never any sample: stalled at once
+    late = t >= (stop + 500) * tick
+    # After the stall the residual is the FT-only loop's (the line, not amplified), within 10 %.
+    assert np.sqrt(np.mean(r_stop[late] ** 2)) == pytest.approx(np.sqrt(np.mean(r_ft[late] ** 2)), rel=0.1)
+    with pytest.raises(ValueError, match="accelerometer"):
+        StateSpaceWoofer(0.3, ft_rate, 1, noise, command_delay_s=1.5e-3, hold_s=2e-3).accelerometers_stalled()
