@@ -3,6 +3,7 @@
 Run::
 
     python benchmarks/bench_state_space_woofer.py [--seconds 8] [--seed 20210601] [--cases bright,faint,novib]
+                                                  [--links ipc]
 
 Cases (one open-loop run each, then the closed loops on the same seed):
 
@@ -20,6 +21,12 @@ printed against the measured one. Per-line rejection: the residual's power withi
 open loop's, Welch PSD (1 s segments) of every baseline that holds the line's telescope, averaged
 over them, in dB; lines at or above the FT's Nyquist frequency are marked, and so are those above
 the FT loop's bandwidth (the tuned integrator's rejection bandwidth, where its ``|S| = 1``).
+
+``--links ipc``: every closed loop runs over the real-time links instead
+(:func:`prex_ctrl.hil.over_links.run_over_links`, lock-stepped, ipc; the accelerometers'
+samples then travel as PRXA messages to the controller node), tuned on the same in-process
+open loop; ``links.stall_timeout_s`` is set to 30 s so that a loaded machine's pauses are not
+taken for a stalled stream.
 """
 from __future__ import annotations
 
@@ -31,12 +38,14 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse
 import json
 import time
+from functools import partial
 
 import numpy as np
 from scipy import signal
 
 from hil_sim.config import load_plant_config
 from prex_ctrl.hil.in_process import ClosedLoopResult, run_closed_loop
+from prex_ctrl.hil.over_links import run_over_links
 
 FAINT = {"fringe_tracker.rate_hz": 100.0, "fringe_tracker.latency_s": 0.002,
          "fringe_tracker.photons_per_exposure": 30.0, "fringe_tracker.visibility": 0.6}
@@ -76,24 +85,27 @@ def per_line(cfg, open_r: ClosedLoopResult, runs: dict[str, ClosedLoopResult]) -
     return out
 
 
-def run_case(name: str, preset: str, overrides: dict, seconds: float, seed: int) -> dict:
+def run_case(name: str, preset: str, overrides: dict, seconds: float, seed: int, links: str = "none") -> dict:
     ov = {"simulation.duration_s": seconds, "simulation.seed": seed, **overrides}
+    if links != "none":
+        ov["links.stall_timeout_s"] = 30.0
+    run = run_closed_loop if links == "none" else partial(run_over_links, transport=links)
     cfg = load_plant_config(preset, ov)
     cfg_ss = load_plant_config(preset, {**ov, "controller.woofer_model": "state_space"})
     t0 = time.perf_counter()
     open_r = run_closed_loop(cfg, "open", seconds)
-    integ = run_closed_loop(cfg, "woofer", seconds, open_result=open_r)
-    ss = run_closed_loop(cfg_ss, "woofer", seconds, open_result=open_r)
+    integ = run(cfg, "woofer", seconds, open_result=open_r)
+    ss = run(cfg_ss, "woofer", seconds, open_result=open_r)
     gain = ss.woofer_gain
     runs = {"integrator": integ, "state_space": ss}
     if name in ("bright", "faint"):
         cfg_acc = load_plant_config(preset, {**ov, "controller.woofer_model": "state_space",
                                              "accelerometers.enabled": True})
-        runs["state_space+acc"] = run_closed_loop(cfg_acc, "woofer", seconds, open_result=open_r)
+        runs["state_space+acc"] = run(cfg_acc, "woofer", seconds, open_result=open_r)
     if name == "faint":
-        runs["prex+state_space"] = run_closed_loop(
+        runs["prex+state_space"] = run(
             cfg_ss, "prex+woofer", seconds, open_result=open_r, controller_options={"woofer_gain_alone": gain})
-    result = {"case": name, "preset": preset, "overrides": overrides, "seconds": seconds, "seed": seed,
+    result = {"case": name, "preset": preset, "overrides": overrides, "seconds": seconds, "seed": seed, "links": links,
               "settle_s": integ.settle_s, "integrator_gain": integ.woofer_gain,
               "integrator_rejection_bandwidth_hz": integ.tuning.loop.rejection_bandwidth_hz,
               "rms_nm": {k: total_rms_nm(r) for k, r in runs.items()},
@@ -110,7 +122,8 @@ def run_case(name: str, preset: str, overrides: dict, seconds: float, seed: int)
 
 
 def print_case(res: dict) -> None:
-    print(f"\n== {res['case']} ({res['preset']}, {res['seconds']:g} s, stats after {res['settle_s']:g} s, "
+    where = "" if res["links"] == "none" else f", over the links ({res['links']})"
+    print(f"\n== {res['case']} ({res['preset']}{where}, {res['seconds']:g} s, stats after {res['settle_s']:g} s, "
           f"seed {res['seed']}; integrator gain {res['integrator_gain']:.3g}; {res['wall_s']:.0f} s wall)")
     print("residual OPD rms (mean over baselines), nm: open %.0f; " % res["open_rms_nm"]
           + "; ".join(f"{k} {v:.1f}" for k, v in res["rms_nm"].items()))
@@ -141,12 +154,14 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=20210601)
     ap.add_argument("--cases", default="bright,faint,novib")
     ap.add_argument("--json", default=None, help="also write the results to this file")
+    ap.add_argument("--links", choices=("none", "ipc"), default="none",
+                    help="run the closed loops over the real-time links (ipc), default in process")
     args = ap.parse_args()
     cases = {"bright": ("vlti_vibrations", {}), "faint": ("vlti_vibrations", FAINT), "novib": ("ideal", {})}
     results = []
     for name in args.cases.split(","):
         preset, ov = cases[name]
-        res = run_case(name, preset, ov, args.seconds, args.seed)
+        res = run_case(name, preset, ov, args.seconds, args.seed, args.links)
         print_case(res)
         results.append(res)
     if args.json:

@@ -326,3 +326,29 @@ def test_plots_write_png(tmp_path):
         plot_bode(loop, tmp_path / "bode.pdf")
     with pytest.raises(ValueError, match="together"):
         plot_rejection(loop, tmp_path / "x.png", opd_psd=piston_like_psd(f))
+
+
+@pytest.mark.parametrize("k_total, g", [(1, 0.5), (3, 0.17), (4, 0.3)])
+def test_a_ramp_leaves_the_lag_of_the_velocity_error_constant(k_total, g):
+    """Hand-simulated: exposure means of x = v t, the integrator u[n+1] = u[n] + g e[n], the
+    correction applied ``k_total - 1`` samples late; its steady lag is v T / g whatever the
+    delay, the model's ``ramp_error_s`` times v, and the budget's drift term its square."""
+    rate, v, n = 1000.0, 2e-6, 4000
+    dt = 1.0 / rate
+    loop = woofer_loop("integrator", g, rate, (k_total - 1) * dt)
+    assert loop.ramp_error_s == pytest.approx(dt / g, rel=1e-6)
+    u = np.zeros(n + k_total)
+    e = np.zeros(n)
+    for i in range(n):
+        x_mean = v * (i + 0.5) * dt  # the exposure [i T, (i + 1) T]
+        e[i] = x_mean - u[i]
+        u[i + k_total] = u[i + k_total - 1] + g * e[i]
+    lag = e[-200:].mean()
+    assert lag == pytest.approx(v * loop.ramp_error_s, rel=1e-3)
+    budget = residual_budget(loop, [1.0, 2.0], [0.0, 0.0], 0.0, drift_m_s=v)
+    assert budget.drift_m2 == pytest.approx(lag ** 2, rel=2e-3) and budget.total_m2 == budget.drift_m2
+    leaky = woofer_loop("leaky_integrator", 0.3, rate, 0.0, leak=0.99)
+    assert leaky.ramp_error_s == math.inf
+    assert residual_budget(leaky, [1.0, 2.0], [0.0, 0.0], 0.0, drift_m_s=v).drift_m2 == math.inf
+    with pytest.raises(ValueError, match="drift_m_s"):
+        residual_budget(loop, [1.0, 2.0], np.zeros((2, 2)), 0.0, drift_m_s=[v, v, v])
