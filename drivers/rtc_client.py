@@ -302,6 +302,7 @@ class RTCClient:
         except BaseException:
             self.close()
             raise
+        self._next_sub = 0  # the socket `receive` reads first
         self._poller = zmq.Poller()
         for s in self._subs:
             self._poller.register(s, zmq.POLLIN)
@@ -325,13 +326,19 @@ class RTCClient:
             None if nothing completed within the timeout.
         """
         deadline = time.monotonic() + max(0.0, float(timeout_s))
+        subs = self._subs
         while True:
             # Drain what is queued before sleeping in poll: reading the EVENTS option costs
-            # far less than a poll system call per message at 4 kHz.
-            for sock in self._subs:
+            # far less than a poll system call per message at 4 kHz. The sockets take turns
+            # (the next call starts after the one that gave a result): a backlog on one
+            # (the telemetry) must not starve another (FT, accelerometers).
+            for k in range(len(subs)):
+                i = (self._next_sub + k) % len(subs)
+                sock = subs[i]
                 while sock.getsockopt(_EVENTS) & _POLLIN:
                     result = self._handle(self._recv_internal(sock))
                     if result is not None:
+                        self._next_sub = (i + 1) % len(subs)
                         return result
             remaining = deadline - time.monotonic()
             if remaining <= 0:

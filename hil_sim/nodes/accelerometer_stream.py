@@ -6,7 +6,8 @@ FT measurements and AO frames, the current sample of
 (:meth:`hil_sim.nodes.rtc_emulator.EmulatedRTC.publish_accelerometers`): the order in which
 the in-process loop (prex_ctrl/hil/in_process.py) hands them to the controller, so that on
 one socket a lock-stepped run over the links is the in-process run. Timestamps are the
-plant's simulated sample times, ns; the counter counts samples from 0.
+plant's simulated sample times plus the sender's epoch (0 in a lock-stepped run, the Unix time
+of its start for ``prex emulate rtc``), ns; the counter counts samples from 0.
 """
 from __future__ import annotations
 
@@ -48,12 +49,14 @@ class AccelerometerStream:
             return None
         return cls(sensors, int(round(config.simulation.clock_rate_hz / config.accelerometers.rate_hz)), rtc)
 
-    def publish_due(self, tick: int) -> None:
-        """At plant tick ``tick`` (from 0): publish the current sample if one is due, and advance the sensors."""
+    def publish_due(self, tick: int, epoch_ns: int = 0) -> None:
+        """At plant tick ``tick`` (from 0): publish the current sample if one is due (stamped
+        ``epoch_ns`` + its time, ns), and advance the sensors."""
         if tick % self.every:
             return
         sensors = self.accelerometers
         t = sensors.time_s
-        self.rtc.publish_accelerometers(self.published, round(t * 1e9), sensors.acceleration_m_s2(), now_s=t)
+        self.rtc.publish_accelerometers(self.published, epoch_ns + round(t * 1e9), sensors.acceleration_m_s2(),
+                                       now_s=t)
         sensors.step()
         self.published += 1

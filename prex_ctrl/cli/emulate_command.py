@@ -7,7 +7,8 @@ controller can be tried on one emulator and the real other device:
 
 - ``rtc``: the simulated telescopes (atmosphere, AO loops, fringe tracker) and their
   emulated RTC: AO telemetry and FT measurements on ``links.telemetry_endpoint`` (FT on
-  ``links.fringe_endpoint`` if set), static data on ``links.static_endpoint``. Timestamps are
+  ``links.fringe_endpoint`` if set), with ``accelerometers.enabled`` the mirrors' accelerometer
+  samples (on ``links.accelerometer_endpoint`` if set), static data on ``links.static_endpoint``. Timestamps are
   Unix-epoch ns (the start time plus simulated time). With ``links.actuator = "zmq"`` it
   also listens to the delay-line nodes' status (``links.actuator_status_endpoint``) and
   moves the simulated delay lines to their reported positions: the fringe tracker sees what
@@ -80,6 +81,7 @@ def _emulate_rtc(config, say) -> dict:
 
     from drivers.wire.actuator import decode_status_fields
     from drivers.wire.errors import WireError
+    from hil_sim.nodes.accelerometer_stream import AccelerometerStream
     from hil_sim.nodes.plant_node import link_security
     from hil_sim.nodes.rtc_emulator import EmulatedRTC
     from hil_sim.plant import HILPlant
@@ -94,8 +96,10 @@ def _emulate_rtc(config, say) -> dict:
         with EmulatedRTC.from_plant(plant, telemetry_endpoint=links.telemetry_endpoint,
                                     static_endpoint=links.static_endpoint, security=link_security(config),
                                     context=context, dtype=np.float64,
-                                    fringe_endpoint=links.fringe_endpoint) as rtc:
+                                    fringe_endpoint=links.fringe_endpoint,
+                                    accelerometer_endpoint=links.accelerometer_endpoint) as rtc:
             rtc.start_static_server()
+            accelerometers = AccelerometerStream.for_plant(config, plant.seed, rtc)
             if links.actuator == "zmq":
                 # The delay lines' metrology, as the fringe tracker sees it.
                 from drivers.zmq_security import secure_client
@@ -129,6 +133,8 @@ def _emulate_rtc(config, say) -> dict:
                             positions[lines.index(line)] = position_nm * 1e-9
                     setpoints = positions
                 step = plant.step(setpoints)
+                if accelerometers is not None:
+                    accelerometers.publish_due(tick, epoch_ns)
                 rtc.publish_step(step, epoch_ns=epoch_ns)
                 frames += len(step.ao_frames) > 0
                 now = time.perf_counter()

@@ -121,3 +121,54 @@ def test_prex_run_without_a_telescope_says_which_endpoint(tmp_path):
     result = subprocess.run([sys.executable, "-m", "prex_ctrl.cli", "run", "--config", str(site), "--seconds", "1"],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 2 and "static" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_prex_run_feeds_the_accelerometers_on_their_own_endpoint_to_the_state_space_woofer(tmp_path):
+    """With ``accelerometers.enabled`` and the state-space woofer, ``prex run`` subscribes to the
+    samples on ``links.accelerometer_endpoint``, takes every one, and says ``ok`` only while they
+    come (``accelerometers.state`` live)."""
+    seconds = 3.0
+    site = write_site_config(
+        tmp_path, accelerometer_endpoint=f"ipc://{tmp_path}/accelerometers",
+        controller=['woofer_model = "state_space"', "[accelerometers]", "enabled = true"])
+    text = site.read_text().replace('mode = "prex+woofer"', 'mode = "woofer"')
+    # A lock-stepped plant on a loaded machine pauses: no telemetry stall may be taken for one here.
+    text = text.replace("[links]\n", "[links]\nstall_timeout_s = 30.0\n")
+    site.write_text(text.replace(f"duration_s = {SECONDS}", f"duration_s = {seconds}"))
+    config = load_plant_config(site)
+    result = tmp_path / "plant.npz"
+    plant = multiprocessing.get_context("spawn").Process(
+        target=plant_process_main, args=(config, seconds, str(result), None, None, {}), daemon=True)
+    plant.start()
+    ctx = zmq.Context()
+    display = ctx.socket(zmq.SUB)
+    display.setsockopt(zmq.SUBSCRIBE, b"status")
+    display.connect(config.links.status_endpoint)
+    try:
+        run = subprocess.Popen([sys.executable, "-m", "prex_ctrl.cli", "run", "--config", str(site),
+                                "--seconds", "60", "--json"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        statuses = []
+        deadline = time.monotonic() + 120
+        while plant.is_alive() and time.monotonic() < deadline:
+            if display.poll(100):
+                statuses.append(json.loads(display.recv_multipart()[1]))
+        plant.join(timeout=30)
+        run.send_signal(2)
+        out, err = run.communicate(timeout=60)
+    finally:
+        display.close(0)
+        ctx.term()
+        if plant.is_alive():
+            plant.terminate()
+    assert plant.exitcode == 0
+    assert run.returncode == 130 and "Traceback" not in err, err
+    final = json.loads(out)
+    samples = int(seconds * config.accelerometers.rate_hz)
+    assert PlantRun.load(result).counters["rtc"]["published"]["acc"] == samples
+    assert final["counters"]["rtc"]["accelerometers"] == {"received": samples, "used": samples, "dropped": {},
+                                                          "gaps": 0}
+    assert final["accelerometers"]["fed"] == samples and final["accelerometers"]["stalls"] == 0
+    flowing = [s for s in statuses if 0 <= s["frame_counter"] < int(seconds * config.ao.frame_rate_hz) - 1]
+    assert flowing and {s["verdict"] for s in flowing} == {"ok"}
+    assert {s["accelerometers"]["state"] for s in flowing} == {"live"}
