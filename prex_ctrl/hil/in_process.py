@@ -411,7 +411,9 @@ def run_closed_loop(
     commanded_crossover = crossover_hz if mode == MODE_PREX_WOOFER else math.nan
 
     plant = HILPlant(config, seed=seed) if stream is None else StreamPlant(config, stream, seed=seed)
-    accelerometers = plant_models.accelerometers(config, plant.seed)
+    # As the controller node: the accelerometers feed the state-space woofer only.
+    accelerometers = (plant_models.accelerometers(config, plant.seed)
+                      if config.controller.woofer_model == "state_space" else None)
     acc_every = (0 if accelerometers is None else
                  int(round(config.simulation.clock_rate_hz / config.accelerometers.rate_hz)))
     recorder = None if record_dir is None else TelemetryRecorder(plant)

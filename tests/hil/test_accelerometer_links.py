@@ -17,6 +17,7 @@ from prex_ctrl.hil.over_links import run_over_links
 
 SECONDS = 3.0
 GAIN = 0.3
+SETTLE = 1.0  # s, statistics start: a woofer-only run need not wait for P-REx's first fits
 TWO_UTS = [{"name": "U1", "x_m": -9.925, "y_m": -20.335}, {"name": "U2", "x_m": 14.887, "y_m": 30.502}]
 # The vibrations of vlti_vibrations on the `ideal` sensors (a fringe tracker continuous in the
 # residual: the 1-nm rounding stays 1 nm); a lock-stepped run on a loaded machine is no stall.
@@ -32,7 +33,7 @@ def config():
 
 @pytest.fixture(scope="module")
 def in_process(config):
-    return run_closed_loop(config, "woofer", SECONDS, woofer_gain=GAIN)
+    return run_closed_loop(config, "woofer", SECONDS, woofer_gain=GAIN, settle_s=SETTLE)
 
 
 def _acc_ledger(result) -> dict:
@@ -40,7 +41,7 @@ def _acc_ledger(result) -> dict:
 
 
 def test_lockstep_run_with_accelerometers_over_the_links_is_the_in_process_run(config, in_process):
-    over = run_over_links(config, "woofer", SECONDS, woofer_gain=GAIN)
+    over = run_over_links(config, "woofer", SECONDS, woofer_gain=GAIN, settle_s=SETTLE)
     samples = int(SECONDS * config.accelerometers.rate_hz)
     assert over.counters["links"]["plant"]["rtc"]["published"]["acc"] == samples
     assert _acc_ledger(over) == {"received": samples, "used": samples, "dropped": {}, "gaps": 0}
@@ -54,7 +55,7 @@ def test_lockstep_run_with_accelerometers_over_the_links_is_the_in_process_run(c
     assert np.max(np.abs(over.residual_opd_m - in_process.residual_opd_m)) < 1.5e-9
     # ... and the accelerometers made a difference that the rounding cannot explain.
     without = run_closed_loop(load_plant_config("vlti_vibrations", overrides=OVERRIDES), "woofer", SECONDS,
-                              woofer_gain=GAIN)
+                              woofer_gain=GAIN, settle_s=SETTLE)
     assert np.max(np.abs(without.setpoints_m - in_process.setpoints_m)) > 20e-9
 
 
@@ -64,7 +65,7 @@ def test_damaged_samples_are_counted_and_a_stall_falls_back_to_the_ft_alone(conf
     loop keeps acting on every frame, and the status is not ``ok``."""
     faults = MessageFaults(np.random.default_rng(3), truncate=0.02, corrupt=0.02, duplicate=0.02,
                            stall=(2.0, 100.0))
-    over = run_over_links(config, "woofer", SECONDS, woofer_gain=GAIN,
+    over = run_over_links(config, "woofer", SECONDS, woofer_gain=GAIN, settle_s=SETTLE,
                           plant_options={**FAULT_PACING, "rtc_options": {"accelerometer_faults": faults}})
     injected = over.counters["links"]["plant"]["rtc"]["injected accelerometers"]
     ledger = _acc_ledger(over)
@@ -87,3 +88,14 @@ def test_damaged_samples_are_counted_and_a_stall_falls_back_to_the_ft_alone(conf
     # loop's vibrations are ~300 nm rms per baseline).
     after = over.tick_time_s >= 2.2
     assert np.sqrt(np.mean(over.residual_opd_m[after] ** 2)) < 150e-9
+
+
+def test_the_integrator_woofer_has_no_use_for_them_in_process_either():
+    """As the controller node does not subscribe, the in-process loop feeds no sample to an
+    integrator woofer: the run is the one without accelerometers (and does not fail)."""
+    base = {**OVERRIDES, "controller.woofer_model": "integrator", "simulation.duration_s": 1.0}
+    on = run_closed_loop(load_plant_config("vlti_vibrations", overrides={**base, "accelerometers.enabled": True}),
+                         "woofer", 1.0, woofer_gain=0.2, settle_s=0.5)
+    off = run_closed_loop(load_plant_config("vlti_vibrations", overrides=base), "woofer", 1.0, woofer_gain=0.2,
+                          settle_s=0.5)
+    assert np.array_equal(on.setpoints_m, off.setpoints_m)
