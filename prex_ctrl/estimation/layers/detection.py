@@ -83,6 +83,8 @@ __all__ = ["default_layer_lags", "detect_layers", "detect_layers_from_maps"]
 
 # Longest default offset, s: a 5 m/s layer moves 2.6 subapertures of 0.91 m.
 _MAX_LAG_S = 0.48
+# Longest offset of the joint fit's refinement, s: the 5 m/s layer moves 5.3 subapertures.
+_REFINE_LAG_S = 0.96
 # Position error of a track's parabola peaks when no offset was deblended, subapertures.
 _PARABOLA_POSITION_ERR = 0.25
 
@@ -145,6 +147,7 @@ def detect_layers_from_maps(
     min_dominant_strength: float = 0.6,
     joint_fit: bool = True,
     halves=None,
+    refine=None,
 ) -> LayerReport:
     """Layers, their winds and strengths from covariance maps (module docstring).
 
@@ -197,6 +200,10 @@ def detect_layers_from_maps(
     halves : tuple of two (maps, counts) pairs, optional
         The same maps of each half of the record: the joint fit then chooses its number of
         layers by the error on the half it was not fitted to (:func:`detect_layers` makes them).
+    refine : tuple (maps, counts, lags_frames), or a function of no arguments returning one, optional
+        Maps at longer offsets on which the joint fit refines the velocities of two or more
+        layers (:func:`prex_ctrl.estimation.layers.joint_fit.fit_layers_jointly`;
+        :func:`detect_layers` makes them).
 
     Returns
     -------
@@ -249,7 +256,7 @@ def detect_layers_from_maps(
     # Step 5b: the joint model fit of every map at once replaces the tracked layers.
     if joint_fit and np.any(lags == 0):
         joint = fit_layers_jointly(raw_images, pairs, lags, frame_rate_hz, pitch_m, reference,
-                                   min_pair_fraction=min_pair_fraction, halves=halves)
+                                   min_pair_fraction=min_pair_fraction, halves=halves, refine=refine)
         # Slower layers stay the static layer's (step 6), as without the joint fit; one moving
         # layer keeps its deblended track, whose speed is unbiased (the model's shape is not
         # the data's exactly: +2-4 % on the plant's single 10 m/s layer over 2 s).
@@ -477,6 +484,7 @@ def detect_layers(
     max_lag_s: float = _MAX_LAG_S,
     n_lags: int = 12,
     remove_noise: bool = True,
+    refine_lag_s: float | None = _REFINE_LAG_S,
     **options,
 ) -> LayerReport:
     """Turbulent layers of a block of POL slopes (Perera et al. 2021, sec. 4; module docstring).
@@ -508,6 +516,11 @@ def detect_layers(
     remove_noise : bool
         Strengths relative to the noise-free slope variance (the one-frame
         covariance at zero separation); False: the zero-lag variance.
+    refine_lag_s : float or None
+        Longest offset, s, of the maps (twice ``n_lags`` of them, capped at a quarter of the
+        data) on which the joint fit refines the velocities of two or more layers, built
+        only then; None, or no longer than ``lags_frames``: no refinement.  A slow layer's
+        velocity error goes as its peak's travel: 0.96 s halves a 5 m/s layer's.
     **options
         Passed to :func:`detect_layers_from_maps`.
 
@@ -564,8 +577,25 @@ def detect_layers(
     if split:
         with np.errstate(invalid="ignore", divide="ignore"):
             halves = tuple((np.where(c > 0.5, m / c, np.nan), c) for m, c in half_sums)
+    refine = None
+    if refine_lag_s is not None:
+        longer = default_layer_lags(frame_rate_hz, pitch_m, n_frames, binning=binning, n_lags=2 * n_lags,
+                                    max_speed_m_s=max_speed_m_s, max_lag_s=refine_lag_s)
+        if longer.size and longer.max() > lags.max():
+            refine = lambda: _pooled_maps(telescopes, mask, np.concatenate([[0], longer]), binning, dtype)  # noqa: E731
     return detect_layers_from_maps(
         pooled, total_counts, lags, frame_rate_hz, pitch_m,
-        zero_lag_variance=variance, reference_variance=reference, halves=halves, **options,
+        zero_lag_variance=variance, reference_variance=reference, halves=halves, refine=refine, **options,
     )
+
+
+def _pooled_maps(telescopes, mask, lags, binning, dtype) -> tuple[NDArray, NDArray, NDArray]:
+    """(maps pooled over the telescopes by their pair counts, the summed counts, ``lags``)."""
+    total_maps = total_counts = 0.0
+    for slopes in telescopes:
+        maps, counts, _ = batch_maps(slopes, mask, lags, binning, "auto", dtype)
+        total_maps = total_maps + np.where(counts > 0, np.nan_to_num(maps) * counts, 0.0)
+        total_counts = total_counts + counts
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(total_counts > 0.5, total_maps / total_counts, np.nan), total_counts, lags
 

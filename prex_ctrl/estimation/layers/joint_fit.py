@@ -66,8 +66,22 @@ layers all carry at least ``min_strength`` of the reference variance (with the h
 those that pass (4)).  The shape's L0 is
 fitted to the dt = 0 map first (:func:`fit_outer_scale`).
 
+Refinement at longer offsets
+----------------------------
+Once N is chosen (N >= 2), the velocities are refitted on maps out to longer offsets when
+they are given (``refine``; :func:`prex_ctrl.estimation.layers.detect_layers` gives 24 up to
+0.96 s).  A velocity is measured by how far its peak moves: a 5 m/s layer moves only 2.6
+subapertures of 0.91 m by 0.48 s, and its error (5 deg, 8 % on 10 s of figure-3 frozen flow)
+is a position error of the order of the maps' sampling error over that short lever arm; by
+0.96 s it moves 5.3 and its errors halve.  Fast layers leave the map there, but the model
+simply has no peak of theirs on those maps.  N is still chosen at the shorter offsets, where
+every layer of interest is on every map (the held-out halves (4) and the BIC (3) were
+validated there).  On the exact expected maps of the figure-3 layers (temporal mean removal
+and block smear included, ``benchmarks/bench_layer_model_bias.py``) the fit is unbiased
+within 1.5 % / 0.7 deg: the errors on data are sampling errors, not the model's.
+
 Errors: the covariance of the velocities is the Gauss-Newton one, (J^T J)^-1 RSS / (n - k),
-times kappa for the correlated residuals.
+times kappa for the correlated residuals (from the refined fit's maps when refined).
 """
 
 from __future__ import annotations
@@ -125,7 +139,7 @@ class JointLayerFit:
         Per layer, strongest first: ``vx_m_s``, ``vy_m_s``, ``speed_m_s``, ``direction_deg``
         (CCW from +x), ``speed_err_m_s``, ``direction_err_deg``, ``vx_err_m_s``,
         ``vy_err_m_s``, ``strength`` (a_k over the reference variance), ``relative_strength``
-        (a_k / sum a), ``travel_subaps`` (|u| times the longest offset).
+        (a_k / sum a), ``travel_subaps`` (|u| times the longest offset of ``maps``).
     bic : list of float
         Criterion (3) for N = 0, 1, ... as far as the search went.
     explained : float
@@ -336,6 +350,17 @@ def _residual_images(problem: _Problem, u: NDArray, coef: NDArray) -> NDArray:
     return out
 
 
+def _refined(problem: _Problem, u: NDArray, refine, frame_rate_hz: float,
+             min_pair_fraction: float) -> tuple[_Problem, NDArray]:
+    """(the problem of the ``refine`` maps, the velocities ``u`` refitted on it), subapertures / s."""
+    r_maps, r_counts, r_lags = refine() if callable(refine) else refine
+    r_dts = np.asarray(r_lags, dtype=np.int64) / float(frame_rate_hz)
+    longer = _Problem(np.asarray(r_maps, dtype=np.float64), np.asarray(r_counts, dtype=np.float64), r_dts,
+                      min_pair_fraction, problem.pitch, problem.outer, problem.scale)
+    fit = least_squares(lambda x: longer.solve(x)[1], u, method="trf", diff_step=1e-4, x_scale=1.0)
+    return longer, fit.x
+
+
 def fit_layers_jointly(
     maps,
     counts,
@@ -353,6 +378,7 @@ def fit_layers_jointly(
     speed_step_m_s: float = 0.25,
     n_starts: int = 3,
     halves=None,
+    refine=None,
 ) -> JointLayerFit:
     """Layers of covariance maps by the joint model fit (1)-(3) of the module docstring.
 
@@ -388,6 +414,10 @@ def fit_layers_jointly(
     halves : tuple of two (maps, counts) pairs, optional
         The same maps of the first and of the second half of the record.  Given, N is chosen by
         the held-out error (4) of the module docstring instead of the BIC (3).
+    refine : tuple (maps, counts, lags_frames), or a function of no arguments returning one, optional
+        Maps of the same data at longer offsets (a dt = 0 map among them): a chosen model of
+        two or more layers has its velocities refitted on them (module docstring,
+        "Refinement"); N is chosen on ``maps`` alone.  A function is called only then.
 
     Returns
     -------
@@ -456,6 +486,12 @@ def fit_layers_jointly(
         if history[k] < history[chosen]:
             chosen = k
     best_u, best_coef, res, best_jac = models[chosen]
+    if refine is not None and best_u.size >= 4:
+        problem, best_u = _refined(problem, best_u, refine, frame_rate_hz, min_pair_fraction)
+        best_coef, res = problem.solve(best_u)
+        res0 = problem.solve(np.zeros(0))[1]
+        n = problem.z.size
+        kappa = _kappa(problem, res)
     best_rss = float(res @ res)
     rss0 = float(res0 @ res0)
     best_coef = best_coef * problem.scale
