@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
+from expected_maps import expected_maps  # noqa: E402
 from frozen_flow import generate  # noqa: E402
 
 from prex_ctrl.control.gate import TweeterGate  # noqa: E402
@@ -25,7 +26,10 @@ from prex_ctrl.estimation.layer_prediction import (  # noqa: E402
     predict_rates,
 )
 from prex_ctrl.estimation.layers import CLASS_MULTIPLE, CLASS_SINGLE, classify_wind, detect_layers  # noqa: E402
+from prex_ctrl.estimation.covariance import batch_maps  # noqa: E402
+from prex_ctrl.estimation.layers.detection import default_layer_lags  # noqa: E402
 from prex_ctrl.estimation.layers.joint_fit import fit_layers_jointly  # noqa: E402
+from prex_ctrl.estimation.subapertures import fully_illuminated_mask  # noqa: E402
 from prex_ctrl.estimation.layers.slope_covariance import slope_covariance  # noqa: E402
 from prex_ctrl.estimation.layers.verdict import analyse_slopes, judge, single_layer_checks  # noqa: E402
 from prex_ctrl.estimation.piston import PistonPredictor  # noqa: E402
@@ -101,6 +105,34 @@ def test_joint_fit_recovers_model_layers(layers):
     assert sum(l["relative_strength"] for l in fit.layers) == pytest.approx(1.0)
 
 
+FIG3 = [(0.4, 5.0, 0.0), (0.3, 10.0, 45.0), (0.3, 15.0, 180.0)]
+
+
+def test_joint_fit_is_unbiased_on_the_exact_expected_maps_of_figure_3():
+    # The estimator's expectation for 10 s of the figure-3 layers (block smear and the
+    # record-long mean removal included), at detect_layers' offsets, then refined on its
+    # longer ones: no noise, so any error is the model's.
+    centres = (np.arange(9) + 0.5) * PITCH - 4.1
+    r = np.hypot(centres[:, None], centres[None, :])
+    mask = fully_illuminated_mask((r <= 4.1 - PITCH / 2 + 1e-9) & (r >= 1.1), 8.2, 1.1)  # the generator's pupil
+    n_frames, binning = 5000, 4
+    lags = np.r_[0, default_layer_lags(RATE, PITCH, n_frames, binning=binning)]
+    longer = np.r_[0, default_layer_lags(RATE, PITCH, n_frames, binning=binning, n_lags=24, max_lag_s=0.96)]
+    assert longer.max() > lags.max()
+    noise = np.random.default_rng(0).normal(size=(n_frames, 2, 9, 9))
+    layers = [(w, v * math.cos(math.radians(a)) / PITCH, v * math.sin(math.radians(a)) / PITCH) for w, v, a in FIG3]
+    maps = expected_maps(layers, lags, n_frames, binning, RATE, PITCH, 25.0)
+    counts = batch_maps(noise, mask, lags, binning)[1]
+    refine = (expected_maps(layers, longer, n_frames, binning, RATE, PITCH, 25.0),
+              batch_maps(noise, mask, longer, binning)[1], longer)
+    for extra in ({}, {"refine": refine}):
+        fit = fit_layers_jointly(maps, counts, lags, RATE, PITCH, 1.0, **extra)
+        assert fit.n_layers == 3
+        found = match(fit.layers, [(v, a) for _, v, a in FIG3], speed_tol=0.02, dir_tol=1.0)
+        for layer, (w, _, _) in zip(found, FIG3):
+            assert layer["strength"] == pytest.approx(w, abs=0.04)
+
+
 def test_joint_fit_finds_no_layer_in_noise():
     maps, counts = model_maps([], LAGS, noise=0.05)
     maps[0, 8, 8] = 1.0
@@ -132,6 +164,33 @@ def test_a_single_layer_of_an_independent_generator_is_one_layer_from_2_s(seed):
     assert len(report.layers) == 1, [(l["speed_m_s"], l["direction_deg"], l["strength"]) for l in report.layers]
     assert report.layers[0]["speed_m_s"] == pytest.approx(10.0, rel=0.02)
     assert angle_diff(report.layers[0]["direction_deg"], 45.0) <= 1.0
+
+
+def test_refinement_at_longer_offsets_removes_the_slow_layers_speed_error():
+    # Seed 9 of the tests' generator: at offsets to 0.48 s the 5 m/s layer's peak moves 2.6
+    # subapertures and its speed comes out 12 % high; refined on offsets to 0.96 s every layer
+    # is within 10 %/5 deg.
+    g = generate(FIG3, 10.0, seed=9)
+    mask = fully_illuminated_mask(g.mask, 8.2, 1.1)
+    slopes = np.where(mask, g.slopes, np.nan)
+    refined = detect_layers(slopes, mask, g.rate_hz, g.pitch_m)
+    short = detect_layers(slopes, mask, g.rate_hz, g.pitch_m, refine_lag_s=None)
+    assert refined.classification == short.classification == CLASS_MULTIPLE
+    slow = match(refined.layers, [(v, a) for _, v, a in FIG3])[0]
+    slow_short = min(short.layers, key=lambda l: math.hypot(l["vx_m_s"] - 5.0, l["vy_m_s"]))
+    assert abs(slow_short["speed_m_s"] - 5.0) > 0.5  # the error this fixes
+    assert abs(slow["speed_m_s"] - 5.0) < 0.5 * abs(slow_short["speed_m_s"] - 5.0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [7, pytest.param(8, marks=pytest.mark.xfail(
+    strict=True, reason="the joint fit keeps one blended layer (the held-out halves reject the second); "
+                        "the tracked layers' 5 m/s speed is 18 % high")), 10, 11])
+def test_figure_3_layers_within_10_percent_and_5_deg_from_10_s(seed):
+    g = generate(FIG3, 10.0, seed=seed)
+    report, wind, _, _, verdict = analyse_slopes(g.slopes, g.mask, g.rate_hz, g.pitch_m, 8.2, 1.1)
+    assert verdict.classification == CLASS_MULTIPLE and wind.quality != QUALITY_OK
+    match(report.layers, [(v, a) for _, v, a in FIG3])
 
 
 @pytest.fixture(scope="module")
