@@ -8,8 +8,8 @@ Run::
 One 9x9 CIAO-like telescope, 500 Hz.  Frozen flow from the generator of
 ``benchmarks/independent_frozen_flow.py`` or, with ``--generator tests``, the tests' own
 ``tests/estimation/frozen_flow.py`` (neither uses anything of the plant) and, unless ``--skip-plant``,
-the plant's noiseless open-loop slopes (``three_layer`` and the figure-1 ``vlti_gravity``
-case).  Each data set goes through :func:`prex_ctrl.estimation.layers.verdict.analyse_slopes`,
+the plant's noiseless open-loop slopes (the layers of ``three_layer`` and of the figure-1
+``vlti_gravity`` case, seen by the geometric sensor of the ``ideal`` preset).  Each data set goes through :func:`prex_ctrl.estimation.layers.verdict.analyse_slopes`,
 the analysis ``prex wind`` and ``prex layers`` share.  A true layer is recovered when a found
 layer is within 10 % in speed and 5 deg in direction of it (each found layer matched once);
 the single case is checked at 2 % / 1 deg on the wind.  Prints one row per data set and the
@@ -19,6 +19,7 @@ pass counts per case.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -134,9 +135,13 @@ def main() -> None:
         ):
             if args.only not in label:
                 continue
+            # The preset's layers seen by the geometric, noiseless sensor of the ``ideal`` preset
+            # (the presets' own sensors may be diffractive, without a slope operator).
+            layers = [dataclasses.asdict(layer) for layer in load_plant_config(preset).atmosphere.layers]
             for seed in args.seeds[: args.plant_seeds]:
-                plant = HILPlant(load_plant_config(preset, overrides={"simulation.duration_s": seconds,
-                                                                       "simulation.seed": seed}))
+                plant = HILPlant(load_plant_config("ideal", overrides={"simulation.duration_s": seconds,
+                                                                        "simulation.seed": seed,
+                                                                        "atmosphere.layers": layers}))
                 rate = plant.config.ao.frame_rate_hz
                 wfs = plant.telescopes[0].wfs
                 sampler = plant._samplers[0]

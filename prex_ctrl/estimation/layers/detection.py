@@ -54,6 +54,10 @@ Method (:func:`detect_layers_from_maps`, one function per step)
    (``static_layer``), not as a wind.  The per-subaperture temporal mean
    removal of the maps takes most of a nearly static layer's variance, so
    its strength is underestimated (0.2 m/s, w = 0.4: ~0.2 over 10 s).
+5b. *Joint fit* (:mod:`prex_ctrl.estimation.layers.joint_fit`): every map
+   at once, N moving theoretical peaks; with two or more layers their
+   velocities are refined on maps out to 0.96 s (``refine_lag_s``), where
+   the 5 m/s layer has moved 5.3 subapertures instead of 2.6.
 7. *Triage* (:mod:`prex_ctrl.estimation.layers.triage`): "single",
    "multiple" or "none".
 """
