@@ -204,14 +204,25 @@ def test_pooled_maps_variant_gives_the_same_report(three_layer_run):
     rate, pitch = plant.config.ao.frame_rate_hz, plant.pupil.pitch_m
     binning = default_binning(rate, pitch)
     lags = np.r_[0, default_layer_lags(rate, pitch, slopes[0].shape[0], binning=binning)]
-    total, pairs = 0.0, 0.0
-    for s in slopes:
-        maps, counts = covariance_maps(s, plant.subap_mask, lags, binning=binning, dtype=np.float32,
-                                       return_counts=True)
-        total, pairs = total + maps * counts, pairs + counts
+
+    def pooled(offsets):
+        total, pairs = 0.0, 0.0
+        for s in slopes:
+            maps, counts = covariance_maps(s, plant.subap_mask, offsets, binning=binning, dtype=np.float32,
+                                           return_counts=True)
+            total, pairs = total + maps * counts, pairs + counts
+        return total, pairs
+
+    total, pairs = pooled(lags)
+    # detect_layers' refinement maps of the joint fit: twice the offsets, to 0.96 s.
+    longer = np.r_[0, default_layer_lags(rate, pitch, slopes[0].shape[0], binning=binning, n_lags=24,
+                                         max_lag_s=0.96)]
+    assert longer.max() > lags.max()
+    longer_total, longer_pairs = pooled(longer)
     again = detect_layers_from_maps(total / pairs, pairs, lags, rate, pitch,
                                     zero_lag_variance=report.zero_lag_variance,
-                                    reference_variance=report.reference_variance)
+                                    reference_variance=report.reference_variance,
+                                    refine=(longer_total / longer_pairs, longer_pairs, longer))
     assert again.classification == report.classification
     for a, b in zip(again.layers, report.layers):
         assert a["vx_m_s"] == pytest.approx(b["vx_m_s"], rel=1e-6)
