@@ -78,7 +78,7 @@ simply has no peak of theirs on those maps.  N is still chosen at the shorter of
 every layer of interest is on every map (the held-out halves (4) and the BIC (3) were
 validated there).  On the exact expected maps of the figure-3 layers (temporal mean removal
 and block smear included, ``benchmarks/bench_layer_model_bias.py``) the fit is unbiased
-within 1.5 % / 0.7 deg: the errors on data are sampling errors, not the model's.
+within 1.6 % / 0.7 deg: the errors on data are sampling errors, not the model's.
 
 Errors: the covariance of the velocities is the Gauss-Newton one, (J^T J)^-1 RSS / (n - k),
 times kappa for the correlated residuals (from the refined fit's maps when refined).
@@ -417,7 +417,8 @@ def fit_layers_jointly(
     refine : tuple (maps, counts, lags_frames), or a function of no arguments returning one, optional
         Maps of the same data at longer offsets (a dt = 0 map among them): a chosen model of
         two or more layers has its velocities refitted on them (module docstring,
-        "Refinement"); N is chosen on ``maps`` alone.  A function is called only then.
+        "Refinement"); N is chosen on ``maps`` alone.  A function is called only then.  A
+        refinement that leaves a layer without a positive amplitude is not taken.
 
     Returns
     -------
@@ -487,11 +488,13 @@ def fit_layers_jointly(
             chosen = k
     best_u, best_coef, res, best_jac = models[chosen]
     if refine is not None and best_u.size >= 4:
-        problem, best_u = _refined(problem, best_u, refine, frame_rate_hz, min_pair_fraction)
-        best_coef, res = problem.solve(best_u)
-        res0 = problem.solve(np.zeros(0))[1]
-        n = problem.z.size
-        kappa = _kappa(problem, res)
+        longer, u = _refined(problem, best_u, refine, frame_rate_hz, min_pair_fraction)
+        coef, longer_res = longer.solve(u)
+        if coef[: u.size // 2].min() > 0:  # else a layer vanished there: keep the chosen fit
+            problem, best_u, best_coef, res = longer, u, coef, longer_res
+            res0 = problem.solve(np.zeros(0))[1]
+            n = problem.z.size
+            kappa = _kappa(problem, res)
     best_rss = float(res @ res)
     rss0 = float(res0 @ res0)
     best_coef = best_coef * problem.scale
