@@ -45,7 +45,7 @@ scale, which the static data does not carry: it is the ``pixel_scale_arcsec`` ar
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -277,10 +277,9 @@ class RTCClient:
         self._restarted = False  # a restart not yet reported by a completed set
         # FT exposures are counted like AO frames: a duplicate applied twice would double a
         # woofer step, a reordered one would apply an old error.
-        self._last_fringe: int | None = None
-        self.fringe_gaps = 0
-        self._last_acc: int | None = None  # the same rules for the accelerometers' samples
-        self.accelerometer_gaps = 0
+        # The counted vector streams (FT measurements, accelerometer samples): last counter and gaps.
+        self._last_counter: dict[str, int | None] = {FRINGE_TRACKER: None, ACCELEROMETERS: None}
+        self._gaps = {FRINGE_TRACKER: 0, ACCELEROMETERS: 0}
         self._pending: dict[int, dict[str, AOWireFrame]] = {}
         self._sets_completed = 0
         self._sets_incomplete = 0
@@ -375,9 +374,9 @@ class RTCClient:
         for name in self.telescopes:
             out[name] = {**self.ledgers[name].as_dict(), "gaps": self.gaps[name], "restarts": self.restarts[name]}
         out[OTHER_TOPICS] = self.ledgers[OTHER_TOPICS].as_dict()
-        out[FRINGE_TRACKER] = {**self.ledgers[FRINGE_TRACKER].as_dict(), "gaps": self.fringe_gaps}
+        out[FRINGE_TRACKER] = {**self.ledgers[FRINGE_TRACKER].as_dict(), "gaps": self._gaps[FRINGE_TRACKER]}
         if self.accelerometers:
-            out[ACCELEROMETERS] = {**self.ledgers[ACCELEROMETERS].as_dict(), "gaps": self.accelerometer_gaps}
+            out[ACCELEROMETERS] = {**self.ledgers[ACCELEROMETERS].as_dict(), "gaps": self._gaps[ACCELEROMETERS]}
         out["frame sets"] = {
             "completed": self._sets_completed,
             "incomplete": self._sets_incomplete,
@@ -544,44 +543,38 @@ class RTCClient:
         return None
 
     def _fringe(self, parts: list[zmq.Frame]) -> FringeWireMeasurement | None:
-        ledger = self.ledgers[FRINGE_TRACKER]
-        try:
-            measurement = decode_fringe_measurement(parts)
-        except WireError as exc:
-            ledger.drop(exc.reason)
-            return None
-        if measurement.opd_m.size != self.n_baselines:
-            ledger.drop("shape mismatch")
-            return None
-        ledger.use()
-        n, last = measurement.counter, self._last_fringe
-        if last is not None and n <= last:
-            ledger.reject("duplicate" if n == last else "stale")
-            return None
-        if last is not None and n > last + 1:
-            self.fringe_gaps += n - last - 1
-        self._last_fringe = n
-        return measurement
+        return self._counted_vector(parts, decode_fringe_measurement, FRINGE_TRACKER, "opd_m", self.n_baselines)
 
     def _accelerometer(self, parts: list[zmq.Frame]) -> AccelerometerSample | None:
-        ledger = self.ledgers[ACCELEROMETERS]
+        return self._counted_vector(parts, decode_accelerometer_sample, ACCELEROMETERS, "acceleration_m_s2",
+                                    len(self.telescopes))
+
+    def _counted_vector(self, parts: list[zmq.Frame], decode: Callable[[list[zmq.Frame]], Any], stream: str,
+                        values: str, size: int) -> Any:
+        """One message of a counted vector stream (FT, accelerometers), or None if it is not used.
+
+        Decode errors and a vector of the wrong ``size`` are dropped under their reason; a
+        counter at or before the last used one is rejected (``duplicate``/``stale``); skipped
+        counters count as gaps.
+        """
+        ledger = self.ledgers[stream]
         try:
-            sample = decode_accelerometer_sample(parts)
+            message = decode(parts)
         except WireError as exc:
             ledger.drop(exc.reason)
             return None
-        if sample.acceleration_m_s2.size != len(self.telescopes):
+        if getattr(message, values).size != size:
             ledger.drop("shape mismatch")
             return None
         ledger.use()
-        n, last = sample.counter, self._last_acc
+        n, last = message.counter, self._last_counter[stream]
         if last is not None and n <= last:
             ledger.reject("duplicate" if n == last else "stale")
             return None
         if last is not None and n > last + 1:
-            self.accelerometer_gaps += n - last - 1
-        self._last_acc = n
-        return sample
+            self._gaps[stream] += n - last - 1
+        self._last_counter[stream] = n
+        return message
 
     def _assemble(self, name: str, frame: AOWireFrame) -> FrameSet | None:
         n = frame.counter
