@@ -11,22 +11,6 @@ from drivers.zmq_parts import recv_parts, send_parts
 from drivers.zmq_wait import wait_readable
 
 
-@pytest.fixture
-def pair(tmp_path):
-    ctx = zmq.Context()
-    pull = ctx.socket(zmq.PULL)
-    push = ctx.socket(zmq.PUSH)
-    for s in (pull, push):
-        s.setsockopt(zmq.LINGER, 0)
-    endpoint = f"ipc://{tmp_path}/parts"
-    pull.bind(endpoint)
-    push.connect(endpoint)
-    yield push, pull
-    push.close()
-    pull.close()
-    ctx.term()
-
-
 def test_parts_arrive_as_sent_and_as_recv_multipart_reads_them(pair):
     push, pull = pair
     array = np.arange(12.0).reshape(3, 4)

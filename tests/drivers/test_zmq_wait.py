@@ -4,26 +4,9 @@ from __future__ import annotations
 
 import threading
 
-import pytest
 import zmq
 
 from drivers.zmq_wait import wait_readable
-
-
-@pytest.fixture
-def pair(tmp_path):
-    ctx = zmq.Context()
-    pull = ctx.socket(zmq.PULL)
-    push = ctx.socket(zmq.PUSH)
-    for s in (pull, push):
-        s.setsockopt(zmq.LINGER, 0)
-    endpoint = f"ipc://{tmp_path}/wait"
-    pull.bind(endpoint)
-    push.connect(endpoint)
-    yield push, pull
-    push.close()
-    pull.close()
-    ctx.term()
 
 
 def test_no_message_is_not_readable(pair):
